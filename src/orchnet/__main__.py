@@ -1,0 +1,3 @@
+from orchnet.cli import main
+
+main()

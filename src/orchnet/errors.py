@@ -1,0 +1,19 @@
+"""One exception hierarchy; the CLI turns any OrchnetError into one line and exit code 2."""
+
+from __future__ import annotations
+
+
+class OrchnetError(Exception):
+    """A known, user-facing error: the message names the file and what was expected."""
+
+
+class DataError(OrchnetError):
+    """A dataset file is missing, malformed or inconsistent."""
+
+
+class ConfigError(OrchnetError):
+    """A configuration file or flag is invalid."""
+
+
+class CheckpointError(OrchnetError):
+    """A checkpoint is missing, corrupt or unsafe to load."""

@@ -1,0 +1,117 @@
+"""Loop ground truth as the ORCHNet paper defines it (Barros et al., section IV-B).
+
+Frame l is a positive of frame j when l < j - window, ||p_l - p_j||_2 < r_th and
+rows[l] == rows[j]. Frame j is an anchor when j >= warmup and it has at least one positive.
+Negatives of j are frames m with ||p_m - p_j||_2 >= r_neg (r_neg defaults to r_th).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from orchnet.errors import DataError
+
+
+@dataclass
+class LoopGroundTruth:
+    """Anchors (sorted frame indices) and, per anchor, its sorted positive frame indices."""
+
+    anchors: np.ndarray
+    positives: list[np.ndarray]
+    positions: np.ndarray
+    rows: np.ndarray
+    r_th: float
+    window: int
+    warmup: int
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.positions)
+
+    def __len__(self) -> int:
+        return len(self.anchors)
+
+    def positives_of(self, frame: int) -> np.ndarray:
+        """Positives of a frame index (empty if the frame is not an anchor)."""
+        k = np.searchsorted(self.anchors, frame)
+        if k < len(self.anchors) and self.anchors[k] == frame:
+            return self.positives[k]
+        return np.empty(0, dtype=np.int64)
+
+    def closest_positive(self, anchor_index: int) -> int:
+        """The physically closest positive of the anchor at position `anchor_index` in `anchors`."""
+        j = self.anchors[anchor_index]
+        pos = self.positives[anchor_index]
+        d = np.linalg.norm(self.positions[pos] - self.positions[j], axis=1)
+        return int(pos[np.argmin(d)])
+
+    def negatives(
+        self,
+        anchor_index: int,
+        n: int,
+        rng: np.random.Generator,
+        r_neg: float | None = None,
+        candidates: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """n random negatives (without replacement when possible) of the anchor `anchors[anchor_index]`.
+
+        Negatives are frames at least `r_neg` metres (default r_th) from the anchor, drawn from
+        `candidates` (default: every frame).
+        """
+        j = self.anchors[anchor_index]
+        r = self.r_th if r_neg is None else r_neg
+        pool = np.arange(self.n_frames) if candidates is None else np.asarray(candidates, dtype=np.int64)
+        d = np.linalg.norm(self.positions[pool] - self.positions[j], axis=1)
+        pool = pool[d >= r]
+        if len(pool) == 0:
+            raise DataError(f"frame {j}: no negatives at least {r} m away")
+        return np.sort(rng.choice(pool, size=n, replace=len(pool) < n))
+
+
+def loop_ground_truth(
+    positions: np.ndarray,
+    rows: np.ndarray | None = None,
+    r_th: float = 10.0,
+    window: int = 600,
+    warmup: int = 0,
+) -> LoopGroundTruth:
+    """Build the loop ground truth with a KD-tree over (N, 3) positions in metres."""
+    positions = np.asarray(positions, dtype=np.float64)
+    if positions.ndim != 2 or positions.shape[1] not in (2, 3):
+        raise DataError(f"positions: expected an (N, 3) array, got shape {positions.shape}")
+    n = len(positions)
+    rows = np.zeros(n, dtype=np.int64) if rows is None else np.asarray(rows)
+    if len(rows) != n:
+        raise DataError(f"rows: {len(rows)} labels for {n} positions")
+    if r_th <= 0 or window < 0 or warmup < 0:
+        raise DataError(f"invalid ground-truth parameters r_th={r_th}, window={window}, warmup={warmup}")
+    if n == 0:
+        return LoopGroundTruth(np.empty(0, np.int64), [], positions, rows, r_th, window, warmup)
+    # One tree per row label: pairs across rows can never be positives. The radius is the
+    # largest float below r_th, so the tree's "<=" test is the paper's strict "<".
+    radius = float(np.nextafter(r_th, 0.0))
+    los, his = [], []
+    for label in np.unique(rows):
+        idx = np.nonzero(rows == label)[0]
+        if len(idx) < 2:
+            continue
+        pairs = cKDTree(positions[idx]).query_pairs(radius, output_type="ndarray")
+        a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        keep = (lo < hi - window) & (hi >= warmup)
+        los.append(lo[keep])
+        his.append(hi[keep])
+    lo = np.concatenate(los) if los else np.empty(0, np.int64)
+    hi = np.concatenate(his) if his else np.empty(0, np.int64)
+    # CSR with anchors as rows sorts the positives of every anchor in C, in O(pairs).
+    m = sparse.csr_matrix((np.ones(len(lo), dtype=np.bool_), (hi, lo)), shape=(n, n))
+    m.sort_indices()
+    indptr, indices = m.indptr, m.indices.astype(np.int64)
+    anchors = np.nonzero(np.diff(indptr))[0]
+    positives = [indices[indptr[a]:indptr[a + 1]] for a in anchors]
+    return LoopGroundTruth(anchors.astype(np.int64), positives,
+                           positions, rows, float(r_th), int(window), int(warmup))

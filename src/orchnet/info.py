@@ -1,0 +1,78 @@
+"""Dataset statistics and ground-truth pictures (`orchnet info`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchnet.data.sequence import Sequence
+from orchnet.groundtruth import LoopGroundTruth, loop_ground_truth
+from orchnet.utils.progress import track
+
+
+def path_length(positions: np.ndarray) -> float:
+    """Travelled distance in metres along (N, 3) positions."""
+    if len(positions) < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
+
+
+def dataset_stats(
+    seq: Sequence, r_th: float = 10.0, window: int = 600, warmup: int = 0, progress: bool = True
+) -> tuple[dict[str, Any], np.ndarray, LoopGroundTruth]:
+    """The `orchnet info` statistics, the points-per-frame array and the ground truth."""
+    counts = np.array(
+        [seq.num_points(i) for i in track(range(len(seq)), "counting points", enabled=progress and len(seq) > 2000)],
+        dtype=np.int64,
+    )
+    gt = loop_ground_truth(seq.positions, seq.rows, r_th=r_th, window=window, warmup=warmup)
+    stats = {
+        "frames": len(seq),
+        "points_per_frame_mean": float(counts.mean()) if len(counts) else 0.0,
+        "points_per_frame_std": float(counts.std()) if len(counts) else 0.0,
+        "path_length_m": path_length(seq.positions),
+        "rows": int(len(np.unique(seq.rows))),
+        "anchors": int(len(gt.anchors)),
+        "r_th": r_th,
+        "window": window,
+        "warmup": warmup,
+        "format": seq.format,
+        "season": seq.meta.get("season"),
+    }
+    return stats, counts, gt
+
+
+def plot_groundtruth(seq: Sequence, gt: LoopGroundTruth, counts: np.ndarray, out_dir: Path) -> list[Path]:
+    """Trajectory with anchors and their positives highlighted, and the points-per-frame histogram."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    xy = seq.positions[:, :2]
+    fig, ax = plt.subplots(figsize=(8, 6))
+    ax.plot(xy[:, 0], xy[:, 1], color="0.75", lw=1, label="trajectory", zorder=1)
+    if len(gt.anchors):
+        pos = np.unique(np.concatenate(gt.positives))
+        ax.scatter(xy[pos, 0], xy[pos, 1], s=6, c="tab:green", label=f"positives ({len(pos)})", zorder=2)
+        ax.scatter(xy[gt.anchors, 0], xy[gt.anchors, 1], s=4, c="tab:red",
+                   label=f"anchors ({len(gt.anchors)})", zorder=3)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"loop ground truth: r_th={gt.r_th:g} m, window={gt.window}")
+    ax.legend(loc="best", fontsize=8)
+    paths = [out_dir / "groundtruth.png"]
+    fig.savefig(paths[0], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.hist(counts, bins=40, color="tab:blue")
+    ax.set_xlabel("points per frame")
+    ax.set_ylabel("frames")
+    paths.append(out_dir / "points_per_frame.png")
+    fig.savefig(paths[1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return paths

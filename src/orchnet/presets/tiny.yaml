@@ -1,0 +1,10 @@
+# tiny preset: each section belongs to one area of orchnet (see orchnet/settings/).
+gt:
+  r_th: 10.0
+  window: 20
+  warmup: 0
+sim: {}
+model: {}
+train: {}
+eval: {}
+localize: {}

@@ -1,0 +1,1 @@
+"""Typed configuration sections, one module per area, kept free of heavy imports."""

@@ -1,0 +1,36 @@
+from __future__ import annotations
+
+import pytest
+
+from orchnet.config import load_config, save_config
+from orchnet.errors import ConfigError
+
+
+def test_presets_load_and_override(tmp_path):
+    for name in ("tiny", "quick", "paper"):
+        cfg = load_config(name)
+        assert cfg.preset == name
+    assert load_config("paper").gt.window == 600
+    cfg = load_config("tiny", overrides={"train.epochs": 3, "gt.r_th": 5.0})
+    assert cfg.train.epochs == 3 and cfg.gt.r_th == 5.0
+    path = save_config(cfg, tmp_path)
+    again = load_config(None, file=path)
+    assert again == cfg
+
+
+def test_unknown_key_in_file(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("train:\n  epoch: 3\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml: unknown config key 'train\.epoch'"):
+        load_config("tiny", file=f)
+
+
+def test_bad_value_and_preset(tmp_path):
+    with pytest.raises(ConfigError, match="gt.r_th"):
+        load_config("tiny", overrides={"gt.r_th": -1})
+    with pytest.raises(ConfigError, match="unknown preset 'huge'"):
+        load_config("huge")
+    f = tmp_path / "bad.yaml"
+    f.write_text("train: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config("tiny", file=f)
