@@ -66,12 +66,17 @@ def _read_yaml(path: Path) -> dict[str, Any]:
 
 
 def preset_dict(name: str) -> dict[str, Any]:
-    """The raw mapping of a shipped preset (tiny, quick, paper)."""
+    """The raw mapping of a shipped preset: section `S` comes from key `name` of presets/S.yaml."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset '{name}': expected one of {', '.join(PRESETS)}")
-    text = resources.files("orchnet.presets").joinpath(f"{name}.yaml").read_text()
-    data = yaml.safe_load(text) or {}
-    data["preset"] = name
+    data: dict[str, Any] = {"preset": name}
+    folder = resources.files("orchnet.presets")
+    for section in Config.model_fields:
+        file = folder.joinpath(f"{section}.yaml")
+        if not file.is_file():
+            continue
+        presets = yaml.safe_load(file.read_text()) or {}
+        data[section] = presets.get(name) or {}
     return data
 
 

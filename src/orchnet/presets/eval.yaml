@@ -1,0 +1,4 @@
+# eval section per preset; keys are those of orchnet/settings/eval.py
+tiny: {}
+quick: {}
+paper: {}
