@@ -28,3 +28,12 @@ def run_cli(args: list[str]):
 
     proc = subprocess.run([sys.executable, "-m", "orchnet", *args], capture_output=True, text=True)
     return proc.returncode, proc.stdout, proc.stderr
+
+
+@pytest.fixture(scope="session")
+def tiny_orchard(tmp_path_factory) -> dict[str, Path]:
+    """Both seasons of the simulator's `tiny` preset, seed 0: {"autumn": DIR, "summer": DIR}."""
+    from orchnet.sim import simulate
+
+    out = tmp_path_factory.mktemp("tiny_orchard")
+    return simulate(out, preset="tiny", season="both", seed=0)
