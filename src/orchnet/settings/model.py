@@ -1,14 +1,54 @@
 from __future__ import annotations
 
-from typing import Literal
+from pydantic import Field, model_validator
 
 from orchnet.settings.base import Section
 
 
 class ModelConfig(Section):
-    """Network settings (owned by orchnet.models)."""
+    """Network and preprocessing settings (owned by orchnet.models; paper, section IV-C).
 
-    backbone: Literal["pointnet", "resnet50"] = "pointnet"
-    aggregator: Literal["mac", "spoc", "gem", "netvlad", "orchnet"] = "orchnet"
-    num_points: int = 4096
-    out_dim: int = 256
+    `backbone` and `aggregator` are names in the model registry (orchnet.models.registry); they are
+    checked when the model is built, so a newly registered component needs no edit here.
+    """
+
+    backbone: str = Field("pointnet", description="registered backbone: pointnet | resnet50")
+    aggregator: str = Field("orchnet", description="registered aggregator: mac | spoc | gem | netvlad | orchnet")
+    num_points: int = Field(4096, ge=1, description="points fed to PointNet per scan (paper: 20000)")
+    out_dim: int = Field(256, ge=1, description="descriptor size K (paper: 2048 PointNet, 512 ResNet50)")
+    normalize: bool = Field(True, description="L2-normalise the final descriptor (retrieval compares by L2)")
+
+    # preprocessing
+    x_range: float = Field(15.0, gt=0, description="crop half-width |x| <= x_range, metres")
+    y_range: float = Field(15.0, gt=0, description="crop half-width |y| <= y_range, metres")
+    bev_size: int = Field(256, ge=16, description="BEV grid cells per side (ResNet50 needs a multiple of 16)")
+    bev_points: int = Field(512, ge=1, description="points sampled before the BEV projection (paper: 512)")
+
+    # training-time augmentation (random rigid transform; paper: yaw uniform in +-180 deg)
+    aug_max_yaw_deg: float = Field(180.0, ge=0, le=180, description="yaw drawn uniformly in +-this, degrees")
+    aug_max_translation: float = Field(0.0, ge=0, description="x/y shift drawn uniformly in +-this, metres")
+    aug_jitter: float = Field(0.0, ge=0, description="std of per-point Gaussian jitter, metres")
+
+    # PointNet backbone
+    pointnet_mlp: list[int] = Field(
+        [64, 64, 64, 128, 1024], min_length=1, description="widths of the shared per-point MLP before local_dim"
+    )
+    local_dim: int = Field(512, ge=1, description="PointNet local feature size F (paper: 512)")
+    tnet: bool = Field(False, description="PointNet input T-Net (3x3 learned alignment)")
+
+    # ResNet50 backbone
+    resnet_width: int = Field(64, ge=8, description="stem width; 64 is the standard ResNet50 (2048-d output)")
+
+    # aggregators
+    netvlad_clusters: int = Field(64, ge=1, description="NetVLAD cluster count (paper: 64)")
+    netvlad_gating: bool = Field(True, description="context gating after the NetVLAD projection")
+    gem_p: float = Field(3.0, gt=0, description="initial GeM exponent p (trainable)")
+    gem_eps: float = Field(1e-6, gt=0, description="GeM clamp floor")
+    orchnet_weight_std: float = Field(0.1, ge=0, description="std of the N(0, std) init of the fusion weights")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ModelConfig":
+        if self.backbone == "resnet50" and self.bev_size % 16:
+            raise ValueError(f"bev_size must be a multiple of 16 for resnet50, got {self.bev_size}")
+        return self
+

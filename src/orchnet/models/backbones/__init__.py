@@ -1,0 +1,6 @@
+"""Backbones: input batch -> local features (B, C, M). Each module registers itself on import."""
+
+from orchnet.models.backbones.pointnet import PointNet
+from orchnet.models.backbones.resnet import ResNet50
+
+__all__ = ["PointNet", "ResNet50"]

@@ -1,0 +1,93 @@
+"""ResNet50 (bottleneck blocks 3-4-6-3) on the 3-channel BEV image, output stride 16 (last stage dilated).
+
+Written from the architecture description (He et al., 2016) in plain PyTorch. A 256 x 256 BEV image gives
+2048 x 16 x 16 features, flattened to 2048 local features over M = 256 cells.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from orchnet.models.registry import register_backbone
+from orchnet.settings.model import ModelConfig
+
+
+def conv_bn(in_ch: int, out_ch: int, k: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
+    """Conv (no bias) + BatchNorm; 'same' padding for odd k."""
+    pad = dilation * (k - 1) // 2
+    return nn.Sequential(
+        nn.Conv2d(in_ch, out_ch, k, stride=stride, padding=pad, dilation=dilation, bias=False),
+        nn.BatchNorm2d(out_ch),
+    )
+
+
+class Bottleneck(nn.Module):
+    """1x1 reduce, 3x3 (stride / dilation), 1x1 expand x4, plus the identity or a 1x1 projection shortcut."""
+
+    expansion = 4
+
+    def __init__(self, in_ch: int, width: int, stride: int = 1, dilation: int = 1) -> None:
+        super().__init__()
+        out_ch = width * self.expansion
+        self.conv1 = conv_bn(in_ch, width, 1)
+        self.conv2 = conv_bn(width, width, 3, stride=stride, dilation=dilation)
+        self.conv3 = conv_bn(width, out_ch, 1)
+        self.shortcut = conv_bn(in_ch, out_ch, 1, stride=stride) if (stride != 1 or in_ch != out_ch) else None
+        # zero-init the last BN scale so each block starts as the identity (stabilises early training)
+        nn.init.zeros_(self.conv3[1].weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        idt = x if self.shortcut is None else self.shortcut(x)
+        h = torch.relu(self.conv1(x))
+        h = torch.relu(self.conv2(h))
+        return torch.relu(self.conv3(h) + idt)
+
+
+@register_backbone("resnet50")
+class ResNet50(nn.Module):
+    """(B, 3, H, W) BEV -> (B, 32 * width, H/16 * W/16) local features (2048 x 256 for width 64, 256 x 256 input)."""
+
+    input_kind = "bev"
+    blocks = (3, 4, 6, 3)
+
+    def __init__(self, in_channels: int = 3, width: int = 64) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, width, 7, stride=2, padding=3, bias=False),
+            nn.BatchNorm2d(width),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, stride=2, padding=1),
+        )
+        stages = []
+        in_ch = width
+        # strides of the four stages; the last keeps resolution with dilation 2 (output stride 16)
+        for i, (n, stride, dilation) in enumerate(zip(self.blocks, (1, 2, 2, 1), (1, 1, 1, 2))):
+            w = width * 2**i
+            blocks = []
+            for j in range(n):
+                # the first block of the dilated stage uses dilation 1 like its predecessor's resolution change
+                d = 1 if (j == 0 and dilation > 1) else dilation
+                blocks.append(Bottleneck(in_ch, w, stride=stride if j == 0 else 1, dilation=d))
+                in_ch = w * Bottleneck.expansion
+            stages.append(nn.Sequential(*blocks))
+        self.layer1, self.layer2, self.layer3, self.layer4 = stages
+        self.out_dim = in_ch
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    @classmethod
+    def from_config(cls, cfg: ModelConfig) -> "ResNet50":
+        return cls(3, cfg.resnet_width)
+
+    def feature_map(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) -> (B, C, H/16, W/16)."""
+        x = self.stem(x)
+        x = self.layer1(x)
+        x = self.layer2(x)
+        x = self.layer3(x)
+        return self.layer4(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.feature_map(x).flatten(2)
