@@ -67,3 +67,40 @@ def _plot_hook():
 
 def register_import(app: typer.Typer) -> None:
     """import-bag and convert-rows (see orchnet.data.bag and orchnet.data.rows)."""
+
+    @app.command("import-bag")
+    def import_bag_cmd(
+        bag: Path = typer.Argument(..., help="ROS 1 .bag file or ROS 2 bag folder."),
+        cloud_topic: str = typer.Option(..., "--cloud-topic", help="sensor_msgs/PointCloud2 topic."),
+        pose_topic: str = typer.Option(
+            ..., "--pose-topic", help="nav_msgs/Odometry or geometry_msgs/PoseStamped topic."
+        ),
+        out: Path = typer.Option(..., "--out", help="Output folder (native orchnet format)."),
+        max_gap: float = typer.Option(0.05, "--max-gap", help="Largest cloud-to-pose time gap in seconds."),
+        bag_time: bool = typer.Option(False, "--bag-time", help="Use recording times instead of header stamps."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output folder."),
+    ) -> None:
+        """Convert a ROS bag's point clouds and poses (nearest-time sync) into the native format."""
+        from orchnet.data.bag import import_bag
+
+        rep = import_bag(bag, cloud_topic, pose_topic, out, max_gap=max_gap, overwrite=overwrite,
+                         use_bag_time=bag_time, progress=True)
+        typer.echo(
+            f"wrote {rep.frames} frames to {rep.out} ({rep.clouds} clouds; dropped {rep.dropped_no_pose} "
+            f"without a pose within {rep.max_gap:g} s, {rep.dropped_empty} empty; "
+            f"{rep.nonfinite_points} NaN/inf points removed; largest gap {rep.largest_gap * 1e3:.1f} ms)"
+        )
+
+    @app.command("convert-rows")
+    def convert_rows_cmd(
+        file: Path = typer.Argument(..., help="Pickled row-label file (.pkl)."),
+        out: Path = typer.Option(..., "--out", help="rows.txt to write (one integer a line)."),
+        allow_pickle: bool = typer.Option(
+            False, "--allow-pickle", help="Confirm you trust FILE: unpickling can run code."
+        ),
+    ) -> None:
+        """Convert a pickled row-label file once into a plain rows.txt."""
+        from orchnet.data.rows import convert_rows
+
+        n = convert_rows(file, out, allow_pickle=allow_pickle)
+        typer.echo(f"wrote {n} row labels to {out}")

@@ -1,0 +1,137 @@
+"""The orchard layout of the paper's authors.
+
+```
+DIR/
+  point_cloud/*.bin            packed records x, y, z, intensity: <f4; ring: <u2; time: <f4 (22 bytes)
+  poses.txt                    one pose a line: 16 numbers (4x4) or 12 (3x4), row-major, sensor-to-world
+   or positions.txt            one position a line: x y z (or x y) in metres; rotation = identity
+  sync_point_cloud_idx.txt     optional: one scan index a line (position in the sorted point_cloud/ list)
+  sync_poses_idx.txt           optional: one pose-line index a line (0-based)
+  timestamps.txt               optional: one time a line, per scan file or per synced frame
+  row_segments.yaml            optional row boxes (see orchnet.data.rows); or rows.txt / rows_file=
+```
+
+Scan files are ordered by the number in their name when every stem is a number (so `2.bin`
+precedes `10.bin`), otherwise by name. Frame k of the sequence is scan `sync_point_cloud_idx[k]`
+with pose `sync_poses_idx[k]`; a missing index file means the identity (0, 1, 2, ...), and then
+the two lists' lengths must agree. Frames inside no row box get the YAML file's `default`
+label (-1 unless set).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchnet.data.records import POINT_RECORD, _read_numbers, check_timestamps, read_column, read_poses, read_records
+from orchnet.data.rows import find_rows
+from orchnet.data.sequence import Sequence
+from orchnet.errors import DataError
+
+SYNC_SCANS = "sync_point_cloud_idx.txt"
+SYNC_POSES = "sync_poses_idx.txt"
+
+
+def _scan_order(names: list[str]) -> list[str]:
+    try:
+        return sorted(names, key=lambda s: float(Path(s).stem))
+    except ValueError:
+        return sorted(names)
+
+
+def read_positions(path: Path) -> np.ndarray:
+    """(N, 4, 4) poses with identity rotation from x y z (or x y) a line."""
+    rows = _read_numbers(path, "positions")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    for i, vals in enumerate(rows):
+        if len(vals) not in (2, 3):
+            raise DataError(f"{path}: position {i}: expected 3 numbers (x y z) or 2 (x y), got {len(vals)}")
+        poses[i, : len(vals), 3] = vals
+    return poses
+
+
+def _read_index(path: Path, limit: int, what: str) -> np.ndarray:
+    idx = read_column(path, "index", int)
+    bad = np.nonzero((idx < 0) | (idx >= limit))[0]
+    if len(bad):
+        raise DataError(f"{path}: entry {int(bad[0])} is {int(idx[bad[0]])}: expected an index into the {limit} {what}")
+    return idx
+
+
+def read_orchard(
+    path: str | os.PathLike,
+    rows_file: str | os.PathLike | None = None,
+    allow_pickle: bool = False,
+    **_: Any,
+) -> Sequence:
+    """Open an orchard-layout folder (scans read lazily)."""
+    path = Path(path)
+    pc = path / "point_cloud"
+    if not pc.is_dir():
+        raise DataError(f"{pc}: folder not found (the orchard layout has point_cloud/*.bin scans)")
+    scan_files = _scan_order([p.name for p in pc.glob("*.bin")])
+    if not scan_files:
+        raise DataError(f"{pc}: no .bin scans found")
+    if (path / "poses.txt").is_file():
+        pose_path = path / "poses.txt"
+        poses = read_poses(pose_path)
+    elif (path / "positions.txt").is_file():
+        pose_path = path / "positions.txt"
+        poses = read_positions(pose_path)
+    else:
+        raise DataError(f"{path}: neither poses.txt nor positions.txt found (expected one pose or position a line)")
+
+    sync_scans, sync_poses = path / SYNC_SCANS, path / SYNC_POSES
+    scan_idx = _read_index(sync_scans, len(scan_files), f"scans of {pc}") if sync_scans.is_file() else None
+    pose_idx = _read_index(sync_poses, len(poses), f"lines of {pose_path}") if sync_poses.is_file() else None
+    if scan_idx is None and pose_idx is None:
+        if len(poses) != len(scan_files):
+            raise DataError(
+                f"{pose_path}: {len(poses)} poses for {len(scan_files)} scans in {pc}: expected one pose a scan "
+                f"(or {SYNC_SCANS} / {SYNC_POSES} index files saying which pairs are synced)"
+            )
+        scan_idx = pose_idx = np.arange(len(poses))
+    elif scan_idx is None:
+        if len(pose_idx) != len(scan_files):
+            raise DataError(f"{sync_poses}: {len(pose_idx)} indices for {len(scan_files)} scans in {pc} "
+                            f"(and no {SYNC_SCANS}): expected one pose index a scan")
+        scan_idx = np.arange(len(scan_files))
+    elif pose_idx is None:
+        if len(scan_idx) != len(poses):
+            raise DataError(f"{sync_scans}: {len(scan_idx)} indices for {len(poses)} poses in {pose_path} "
+                            f"(and no {SYNC_POSES}): expected one scan index a pose")
+        pose_idx = np.arange(len(poses))
+    elif len(scan_idx) != len(pose_idx):
+        raise DataError(f"{sync_poses}: {len(pose_idx)} indices but {sync_scans} has {len(scan_idx)}: "
+                        "expected one pose index per synced scan")
+
+    poses = poses[pose_idx]
+    names = [scan_files[int(i)] for i in scan_idx]
+    n = len(names)
+    ts_path = path / "timestamps.txt"
+    if ts_path.is_file():
+        ts = read_column(ts_path, "timestamp")
+        if len(ts) == len(scan_files):
+            ts = ts[scan_idx]
+        elif len(ts) != n:
+            raise DataError(f"{ts_path}: {len(ts)} timestamps: expected one a scan file ({len(scan_files)}) "
+                            f"or one a synced frame ({n})")
+        check_timestamps(ts_path, ts)
+    else:
+        ts = np.arange(n, dtype=np.float64) / 10.0
+    rows, rows_source = find_rows(path, poses[:, :3, 3], rows_file=rows_file, allow_pickle=allow_pickle)
+    return Sequence(
+        root=path,
+        poses=poses,
+        rows=rows,
+        timestamps=ts,
+        reader=lambda i: read_records(pc / names[i], POINT_RECORD),
+        scan_names=[f"point_cloud/{s}" for s in names],
+        format="orchard",
+        meta={"sensor": "unknown", "source": f"orchard layout: {path}", "rows_source": rows_source,
+              "pose_source": pose_path.name},
+        point_counter=lambda i: (pc / names[i]).stat().st_size // POINT_RECORD.itemsize,
+    )

@@ -1,0 +1,185 @@
+"""Folders of .pcd files (read and written with pypcd4: ascii, binary, binary_compressed).
+
+```
+DIR/
+  *.pcd  (or pcd/*.pcd)   one scan a file, sensor frame; ordered by the number in the name if all are numbers
+  poses.txt               one pose a line: 12 (3x4) or 16 (4x4) numbers, sensor-to-world
+  timestamps.txt          optional, one time a line (seconds, strictly increasing)
+  rows.txt                optional row labels (or row_segments.yaml, see orchnet.data.rows)
+```
+
+PCD fields map onto the POINT_RECORD names: x, y, z; intensity from `intensity`, `i`,
+`reflectance` or `reflectivity`; ring from `ring` or `channel`; time from `time`, `t` or
+`timestamp` (values copied as they are). Fields without a counterpart are ignored; missing
+ones are zero.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from orchnet.data.records import POINT_RECORD, check_timestamps, read_column, read_poses, write_poses
+from orchnet.data.rows import find_rows
+from orchnet.data.sequence import Sequence
+from orchnet.errors import DataError
+from orchnet.utils.io import atomic_dir
+
+#: POINT_RECORD field -> accepted PCD field names, first match wins.
+FIELD_ALIASES: dict[str, tuple[str, ...]] = {
+    "x": ("x",),
+    "y": ("y",),
+    "z": ("z",),
+    "intensity": ("intensity", "i", "reflectance", "reflectivity"),
+    "ring": ("ring", "channel"),
+    "time": ("time", "t", "timestamp"),
+}
+ENCODINGS = ("ascii", "binary", "binary_compressed")
+
+
+def _scan_order(paths: list[Path]) -> list[Path]:
+    try:
+        return sorted(paths, key=lambda p: float(p.stem))
+    except ValueError:
+        return sorted(paths, key=lambda p: p.name)
+
+
+def read_pcd(path: Path) -> np.ndarray:
+    """Structured POINT_RECORD array of one .pcd file."""
+    from pydantic import ValidationError
+    from pypcd4 import PointCloud
+
+    try:
+        pc = PointCloud.from_path(path)
+    except FileNotFoundError:
+        raise DataError(f"{path}: scan file not found") from None
+    except (ValueError, RuntimeError, ValidationError, UnicodeDecodeError, OSError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DataError(f"{path}: not a readable PCD file ({first})") from None
+    data = pc.pc_data
+    if len(data) != pc.metadata.points:
+        raise DataError(f"{path}: header says {pc.metadata.points} points but the file holds {len(data)} (truncated?)")
+    names = set(data.dtype.names or ())
+    missing = [k for k in ("x", "y", "z") if k not in names]
+    if missing:
+        raise DataError(f"{path}: PCD fields {sorted(names)} lack {', '.join(missing)}: expected x, y, z")
+    out = np.zeros(len(data), dtype=POINT_RECORD)
+    for target, aliases in FIELD_ALIASES.items():
+        for a in aliases:
+            if a in names:
+                out[target] = data[a]
+                break
+    return out
+
+
+def pcd_point_count(path: Path) -> int:
+    """Number of points from the POINTS (or WIDTH x HEIGHT) header line, without reading the data."""
+    width = height = None
+    with open(path, "rb") as fp:
+        for _ in range(20):
+            line = fp.readline().decode("ascii", "replace").split()
+            if not line:
+                continue
+            key = line[0].upper()
+            if key == "POINTS":
+                return int(line[1])
+            if key == "WIDTH":
+                width = int(line[1])
+            elif key == "HEIGHT":
+                height = int(line[1])
+            elif key == "DATA":
+                break
+    if width is None:
+        raise DataError(f"{path}: PCD header has no POINTS or WIDTH line")
+    return width * (height or 1)
+
+
+def read_pcd_folder(
+    path: str | os.PathLike,
+    poses_file: str | os.PathLike | None = None,
+    rows_file: str | os.PathLike | None = None,
+    allow_pickle: bool = False,
+    **_: Any,
+) -> Sequence:
+    """Open a folder of .pcd scans plus poses.txt (scans read lazily)."""
+    path = Path(path)
+    scan_dir = path if any(path.glob("*.pcd")) else path / "pcd"
+    files = _scan_order(list(scan_dir.glob("*.pcd")))
+    if not files:
+        raise DataError(f"{path}: no .pcd files found (expected DIR/*.pcd or DIR/pcd/*.pcd)")
+    pose_path = Path(poses_file) if poses_file is not None else path / "poses.txt"
+    if not pose_path.is_file():
+        raise DataError(f"{pose_path}: poses file not found (expected 12 or 16 numbers a line, one line a scan)")
+    poses = read_poses(pose_path)
+    if len(poses) != len(files):
+        raise DataError(f"{pose_path}: {len(poses)} poses for {len(files)} .pcd scans in {scan_dir}: "
+                        "expected one pose a scan")
+    n = len(files)
+    if (path / "timestamps.txt").is_file():
+        ts = read_column(path / "timestamps.txt", "timestamp")
+        if len(ts) != n:
+            raise DataError(f"{path / 'timestamps.txt'}: {len(ts)} timestamps for {n} scans")
+        check_timestamps(path / "timestamps.txt", ts)
+    else:
+        ts = np.arange(n, dtype=np.float64) / 10.0
+    rows, rows_source = find_rows(path, poses[:, :3, 3], rows_file=rows_file, allow_pickle=allow_pickle)
+    return Sequence(
+        root=path,
+        poses=poses,
+        rows=rows,
+        timestamps=ts,
+        reader=lambda i: read_pcd(files[i]),
+        scan_names=[str(f.relative_to(path)) for f in files],
+        format="pcd",
+        meta={"sensor": "unknown", "source": f"pcd folder: {path}", "rows_source": rows_source},
+        point_counter=lambda i: pcd_point_count(files[i]),
+    )
+
+
+def write_pcd(path: Path, points: np.ndarray, encoding: str = "binary_compressed") -> None:
+    """Write one scan (structured or (M, >=3) float array) as a PCD file with x y z intensity ring time."""
+    from pypcd4 import Encoding, PointCloud
+
+    if encoding not in ENCODINGS:
+        raise DataError(f"{path}: unknown PCD encoding {encoding!r}: expected one of {', '.join(ENCODINGS)}")
+    from orchnet.data.native import as_point_records
+
+    rec = as_point_records(points)
+    pc = PointCloud.from_points(
+        [np.ascontiguousarray(rec[name]) for name in POINT_RECORD.names],
+        POINT_RECORD.names,
+        [POINT_RECORD[name] for name in POINT_RECORD.names],
+    )
+    pc.save(path, encoding=Encoding(encoding))
+
+
+def write_pcd_folder(
+    path: str | os.PathLike,
+    scans: Iterable[np.ndarray],
+    poses: np.ndarray,
+    timestamps: np.ndarray | None = None,
+    rows: np.ndarray | None = None,
+    encoding: str = "binary_compressed",
+    overwrite: bool = False,
+) -> Path:
+    """Write a .pcd folder (NNNNNN.pcd, poses.txt, timestamps.txt, rows.txt) atomically."""
+    path = Path(path)
+    poses = np.asarray(poses, dtype=np.float64)
+    with atomic_dir(path, overwrite=overwrite) as tmp:
+        n = 0
+        for i, pts in enumerate(scans):
+            write_pcd(tmp / f"{i:06d}.pcd", pts, encoding=encoding)
+            n += 1
+        if n != len(poses):
+            raise DataError(f"{path}: {n} scans but {len(poses)} poses: expected one pose a scan")
+        write_poses(tmp / "poses.txt", poses)
+        if timestamps is not None:
+            ts = np.asarray(timestamps, dtype=np.float64)
+            check_timestamps(path / "timestamps.txt", ts)
+            np.savetxt(tmp / "timestamps.txt", ts, fmt="%.6f")
+        if rows is not None:
+            np.savetxt(tmp / "rows.txt", np.asarray(rows, dtype=np.int64), fmt="%d")
+    return path
