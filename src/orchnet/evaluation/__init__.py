@@ -1,0 +1,14 @@
+"""Evaluation: the paper's growing-database retrieval protocol, metrics, reports and Scan Context."""
+
+from orchnet.evaluation.metrics import TOP_N, chance_recall, n_1pct
+from orchnet.evaluation.retrieval import RetrievalResult, evaluate_distances, evaluate_retrieval, topk
+
+__all__ = [
+    "TOP_N",
+    "RetrievalResult",
+    "chance_recall",
+    "evaluate_distances",
+    "evaluate_retrieval",
+    "n_1pct",
+    "topk",
+]
