@@ -1,0 +1,1 @@
+"""Training: LazyTriplet / LazyQuadruplet losses, negative mining, cached inputs, the training loop, checkpoints."""

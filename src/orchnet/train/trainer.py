@@ -1,0 +1,272 @@
+"""The training loop: cached inputs, LazyTriplet steps, validation, atomic checkpoints, exact resume, DDP."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from orchnet.errors import CheckpointError, ConfigError, DataError
+from orchnet.train import ddp
+from orchnet.train.checkpoint import read_checkpoint, save_checkpoint, set_rng_state, unwrap
+
+METRIC_FIELDS = ("step", "epoch", "loss", "active", "d_ap", "d_an", "lr", "inputs_per_s",
+                 "val_recall_1", "val_recall_1pct", "val_chance_1", "val_chance_1pct")
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced."""
+
+    run_dir: Path
+    steps: int
+    epochs: float
+    best_recall_1pct: float | None
+    best_step: int | None
+    first_loss: float | None
+    last_loss: float | None
+    seconds: float
+    inputs_per_s: float
+    history: list[dict[str, Any]] = field(default_factory=list)
+    split: Any = None
+
+
+def _step_seed(seed: int, step: int) -> int:
+    # Torch's own RNG (dropout, random mining) is reseeded every step from (seed, step).
+    return int(np.random.default_rng([seed, 0x70C4, step]).integers(0, 2**62))
+
+
+class _MetricsLog:
+    """metrics.csv (always) and TensorBoard scalars (when tensorboard is installed), rank 0 only."""
+
+    def __init__(self, run_dir: Path, keep_until: int | None) -> None:
+        self.path = run_dir / "metrics.csv"
+        rows: list[dict[str, str]] = []
+        if keep_until is not None and self.path.is_file():
+            with self.path.open() as fh:
+                rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= keep_until]
+        # Rewrite without the rows a killed run logged after its last checkpoint.
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=METRIC_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+        from orchnet.utils.io import atomic_write_text
+
+        atomic_write_text(self.path, buf.getvalue())
+        self.fh = self.path.open("a", newline="")
+        self.writer = csv.DictWriter(self.fh, fieldnames=METRIC_FIELDS)
+        self.tb = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter  # needs the optional tensorboard package
+
+            self.tb = SummaryWriter(str(run_dir / "tensorboard"))
+        except ImportError:
+            self.tb = None
+
+    def write(self, row: dict[str, Any]) -> None:
+        self.writer.writerow({k: ("" if row.get(k) is None else row[k]) for k in METRIC_FIELDS})
+        self.fh.flush()
+        if self.tb is not None:
+            for k, v in row.items():
+                if k not in ("step", "epoch") and isinstance(v, (int, float)):
+                    self.tb.add_scalar(k, v, row["step"])
+
+    def close(self) -> None:
+        self.fh.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def load_dataset(dataset: str | Path):
+    """(Sequence, LoopGroundTruth builder) for a dataset folder."""
+    from orchnet.data import load_sequence
+
+    return load_sequence(Path(dataset))
+
+
+def ground_truth(seq, cfg):
+    """Loop ground truth of a sequence with the config's gt section."""
+    from orchnet.groundtruth import loop_ground_truth
+
+    return loop_ground_truth(seq.positions, seq.rows, r_th=cfg.gt.r_th, window=cfg.gt.window, warmup=cfg.gt.warmup)
+
+
+def validate(model, seq, gt, anchors, cfg, cache=None, device=None):
+    """RetrievalResult of the given anchor frames, querying the full earlier database."""
+    from orchnet.evaluation import evaluate_retrieval
+    from orchnet.train.describe import compute_descriptors
+
+    desc = compute_descriptors(model, seq, cfg.model, batch_size=cfg.train.eval_batch_size, progress=False,
+                               cache=cache, device=device)
+    return evaluate_retrieval(desc, gt, window=cfg.gt.window, anchors=anchors)
+
+
+def train(
+    config,
+    dataset: str | Path | None,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+) -> TrainResult:
+    """Train `config.model` on `dataset` into run folder `out` (or continue RUN=out with resume=True)."""
+    from orchnet.train.checkpoint import config_of
+
+    run_dir = Path(out)
+    state = None
+    if resume:
+        last = run_dir / "last.pt"
+        if not last.is_file():
+            raise CheckpointError(f"{last}: nothing to resume (no last.pt in the run folder)")
+        state = read_checkpoint(last)
+        config = config_of(state)
+        dataset = state["meta"].get("dataset") if dataset is None else dataset
+    if dataset is None:
+        raise ConfigError("train: --dataset is required")
+    tc = config.train
+    info = ddp.setup(tc.device)
+    try:
+        return _train(config, Path(dataset), run_dir, state, progress, info)
+    finally:
+        ddp.teardown(info)
+
+
+def _train(config, dataset: Path, run_dir: Path, state, progress: bool, info: ddp.DistInfo) -> TrainResult:
+    from orchnet.config import save_config
+    from orchnet.models import build_model_from_config
+    from orchnet.train.data import Split, StepDataset, TripletSampler, build_cache, split_anchors
+    from orchnet.train.losses import build_loss, needs_other
+
+    tc = config.train
+    seq = load_dataset(dataset)
+    gt = ground_truth(seq, config)
+    split = Split.from_dict(state["meta"]["split"]) if state is not None else split_anchors(gt, tc)
+    loss_fn = build_loss(tc.loss, tc.margin, tc.margin2, tc.distance, tc.mining)
+    sampler = TripletSampler(gt, split, tc, with_other=needs_other(tc.loss),
+                             world_size=info.world_size, rank=info.rank)
+    spe = sampler.steps_per_epoch
+    total = tc.max_steps if tc.max_steps is not None else tc.epochs * spe
+    cache_dir = Path(tc.cache_dir) if tc.cache_dir else run_dir / "cache"
+    if info.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(config, run_dir)
+        cache = build_cache(seq, config.model, cache_dir, progress=progress)
+    ddp.barrier(info)
+    if not info.is_main:
+        cache = build_cache(seq, config.model, cache_dir, progress=False)
+
+    torch.manual_seed(tc.seed)  # the initial weights depend on the seed only
+    model = build_model_from_config(config.model).to(info.device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    step, best, best_step = 0, None, None
+    if state is not None:
+        unwrap(model).load_state_dict(state["model_state"])
+        optimizer.load_state_dict(state["optimizer"])
+        set_rng_state(state["rng"])
+        step = int(state["step"])
+        best = state["meta"].get("best_recall_1pct")
+        best_step = state["meta"].get("best_step")
+    net = ddp.wrap(model, info)
+    use_amp = tc.amp and info.device.type == "cuda"
+
+    meta = {"dataset": str(Path(dataset).resolve()), "split": split.to_dict(), "steps_per_epoch": spe,
+            "world_size": info.world_size}
+    log = _MetricsLog(run_dir, keep_until=step if state is not None else None) if info.is_main else None
+
+    def checkpoint(name: str, at: int) -> None:
+        save_checkpoint(run_dir / name, model, config, optimizer, step=at, epoch=at // spe,
+                        meta={**meta, "best_recall_1pct": best, "best_step": best_step})
+
+    def run_validation(at: int) -> dict[str, Any]:
+        nonlocal best, best_step
+        if len(split.val) == 0:
+            return {}
+        res = validate(model, seq, gt, split.val, config, cache=cache, device=info.device)
+        row = {"val_recall_1": res.recall[1], "val_recall_1pct": res.recall_1pct,
+               "val_chance_1": res.chance[1], "val_chance_1pct": res.chance["1pct"]}
+        if best is None or res.recall_1pct > best:
+            best, best_step = float(res.recall_1pct), at
+            checkpoint("best.pt", at)
+        return row
+
+    loader = torch.utils.data.DataLoader(
+        StepDataset(sampler, cache, tc.augment, step, total), batch_size=None, shuffle=False,
+        num_workers=tc.workers, persistent_workers=False,
+    )
+    history: list[dict[str, Any]] = []
+    first_loss = last_loss = None
+    t0 = time.perf_counter()
+    n_inputs = 0
+    bar = None
+    if progress and info.is_main:
+        from orchnet.utils.progress import make_progress
+
+        bar = make_progress()
+        bar.start()
+        task = bar.add_task(f"training {config.model.backbone}+{config.model.aggregator}", total=total,
+                            completed=step, info="")
+    try:
+        for item in loader:
+            s = int(item["step"])
+            torch.manual_seed(_step_seed(tc.seed, s))
+            net.train()
+            x = item["inputs"].to(info.device, non_blocking=True)
+            b, m = int(item["batch"]), int(item["negatives"])
+            with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=use_amp):
+                d = net(x)
+            d = d.float()
+            a, p = d[:b], d[b:2 * b]
+            negs = d[2 * b:2 * b + b * m].reshape(b, m, -1)
+            other = d[2 * b + b * m:] if item["other"] else None
+            out = loss_fn(a, p, negs, other)
+            optimizer.zero_grad(set_to_none=True)
+            out.loss.backward()
+            if tc.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+            optimizer.step()
+            step = s + 1
+            n_inputs += len(x) * info.world_size
+            loss = float(out.loss.detach())
+            if not np.isfinite(loss):
+                raise DataError(f"training diverged at step {step}: loss is {loss} (lower --lr?)")
+            first_loss = loss if first_loss is None else first_loss
+            last_loss = loss
+            rate = n_inputs / max(time.perf_counter() - t0, 1e-9)
+            row: dict[str, Any] = {"step": step, "epoch": round(step / spe, 4), "loss": loss,
+                                   "active": out.active, "d_ap": out.d_ap, "d_an": out.d_an,
+                                   "lr": optimizer.param_groups[0]["lr"], "inputs_per_s": round(rate, 2)}
+            epoch_end = step % spe == 0
+            if info.is_main:
+                epoch_no = step // spe
+                if epoch_end and tc.val_every and epoch_no % tc.val_every == 0 and step < total:
+                    if bar is not None:
+                        bar.update(task, info=f"loss {loss:.4f} | validating...")
+                    row.update(run_validation(step))
+                if step == total:
+                    row.update(run_validation(step))
+                if step % tc.log_every == 0 or step == total or "val_recall_1pct" in row:
+                    log.write(row)
+                history.append(row)
+                if step % tc.checkpoint_every == 0 or step == total:
+                    checkpoint("last.pt", step)
+                if bar is not None:
+                    val = f" | val R@1% {row['val_recall_1pct']:.3f}" if "val_recall_1pct" in row else ""
+                    bar.update(task, completed=step,
+                               info=f"loss {loss:.4f} | {rate:.1f} scans/s | epoch {step / spe:.2f}{val}")
+            ddp.barrier(info) if (epoch_end or step == total) else None
+    finally:
+        if bar is not None:
+            bar.stop()
+        if log is not None:
+            log.close()
+    if info.is_main and best is None:
+        # No validation anchors: the final weights are the best we know.
+        checkpoint("best.pt", step)
+    seconds = time.perf_counter() - t0
+    return TrainResult(run_dir, step, step / spe, best, best_step, first_loss, last_loss, seconds,
+                       n_inputs / max(seconds, 1e-9), history, split)
