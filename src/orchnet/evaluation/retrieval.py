@@ -320,6 +320,33 @@ def topk(
     return masked_topk(l2_distance_rows(x), q, q - int(window), int(k), chunk_elems, np.sqrt)
 
 
+def topk_rows(d: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Column indices and values of the k smallest entries of each row of d (inf = excluded).
+
+    Returns ((R, min(k, C)) int64, float64), smallest first, equal values ordered by column index;
+    slots that only found inf hold column -1.
+    """
+    width = d.shape[1]
+    kk = min(k, width)
+    if kk < width:
+        kth = np.partition(d, kk - 1, axis=1)[:, kk - 1]
+    else:
+        kth = d.max(axis=1)
+    lt = d < kth[:, None]
+    eq = d == kth[:, None]
+    need = kk - lt.sum(axis=1)
+    # Among the entries equal to the k-th value, the lowest column indices fill the free slots.
+    chosen = lt | (eq & (np.cumsum(eq, axis=1) <= need[:, None]))
+    r, c = np.nonzero(chosen)
+    cols = c.reshape(len(d), kk)
+    vals = d[r, c].reshape(len(d), kk)
+    srt = np.lexsort((cols, vals), axis=1)
+    cols = np.take_along_axis(cols, srt, axis=1)
+    vals = np.take_along_axis(vals, srt, axis=1)
+    cols[~np.isfinite(vals)] = -1
+    return cols, vals
+
+
 def masked_topk(
     distance_rows: DistanceRows,
     queries: np.ndarray,
@@ -347,23 +374,8 @@ def masked_topk(
         width = int(e.max())
         d = np.array(distance_rows(queries[rows], e), dtype=np.float64)[:, :width]
         d[np.arange(width)[None, :] >= e[:, None]] = np.inf
-        kk = min(k, width)
-        if kk < width:
-            kth = np.partition(d, kk - 1, axis=1)[:, kk - 1]
-        else:
-            kth = d.max(axis=1)
-        lt = d < kth[:, None]
-        eq = d == kth[:, None]
-        need = kk - lt.sum(axis=1)
-        chosen = lt | (eq & (np.cumsum(eq, axis=1) <= need[:, None]))
-        r, c = np.nonzero(chosen)
-        cols = c.reshape(len(rows), kk)
-        vals = d[r, c].reshape(len(rows), kk)
-        srt = np.lexsort((cols, vals), axis=1)
-        cols = np.take_along_axis(cols, srt, axis=1)
-        vals = np.take_along_axis(vals, srt, axis=1)
-        finite = np.isfinite(vals)
-        cols[~finite] = -1
+        cols, vals = topk_rows(d, k)
+        kk = cols.shape[1]
         idx_out[rows, :kk] = cols
         dist_out[rows, :kk] = vals
         start = stop
