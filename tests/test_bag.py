@@ -85,6 +85,7 @@ def write_bag(path, ros1=False, pose_type="nav_msgs/msg/Odometry", cloud_stamps=
             else:
                 msg = T["geometry_msgs/msg/PoseStamped"](header=header(int(t), "map"), pose=P)
             writer.write(c_pose, int(t), serialize(msg, pose_type))
+        last_rec = 0
         for k, s in enumerate(cloud_stamps):
             t = T0 + int(round(s * 1e9))
             rec = make_cloud(k, 40 + k)
@@ -94,7 +95,8 @@ def write_bag(path, ros1=False, pose_type="nav_msgs/msg/Odometry", cloud_stamps=
             msg = T["sensor_msgs/msg/PointCloud2"](
                 header=header(t, "velodyne"), height=1, width=len(rec), fields=fields, is_bigendian=False,
                 point_step=STEP, row_step=STEP * len(rec), data=pack(rec), is_dense=False)
-            t_rec = max(t, max(written["cloud_t"], default=t)) + 1000  # recording time never goes back
+            t_rec = max(t + 1000, last_rec + 1_000_000)  # recording time never goes back
+            last_rec = t_rec
             writer.write(c_cloud, t_rec, serialize(msg, "sensor_msgs/msg/PointCloud2"))
             written["clouds"].append(rec)
             written["cloud_t"].append(t)
