@@ -1,9 +1,85 @@
+"""AMCL localisation settings; names follow the ROS `amcl` node where the parameter exists there."""
+
 from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import Field, model_validator
 
 from orchnet.settings.base import Section
 
 
 class LocalizeConfig(Section):
-    """AMCL localisation settings (owned by orchnet.localize)."""
+    """AMCL localisation settings (owned by orchnet.localize).
 
-    particles: int = 500
+    ROS `amcl` names and defaults where the parameter exists there (particle counts, odometry
+    alphas, update gating, laser model, recovery); the rest is specific to orchnet.
+    """
+
+    # --- particle filter (ROS amcl) ---
+    min_particles: int = Field(100, ge=1)
+    max_particles: int = Field(5000, ge=1)
+    kld_err: float = Field(0.01, gt=0)  # KLD-sampling: max error between true and estimated distribution
+    kld_z: float = Field(0.99, gt=0)  # KLD-sampling: the z value of the bound (ROS passes this number as z)
+    update_min_d: float = Field(0.2, ge=0)  # metres travelled before a filter update
+    update_min_a: float = Field(math.pi / 6.0, ge=0)  # radians turned before a filter update
+    resample_interval: int = Field(2, ge=1)  # filter updates between resamplings
+    recovery_alpha_slow: float = Field(0.0, ge=0, le=1)  # 0 disables the w_slow/w_fast recovery
+    recovery_alpha_fast: float = Field(0.0, ge=0, le=1)
+    # --- odometry motion model (ROS amcl "diff-corrected": alphas scale variances) ---
+    odom_alpha1: float = Field(0.2, ge=0)  # rotation noise from rotation
+    odom_alpha2: float = Field(0.2, ge=0)  # rotation noise from translation
+    odom_alpha3: float = Field(0.2, ge=0)  # translation noise from translation
+    odom_alpha4: float = Field(0.2, ge=0)  # translation noise from rotation
+    # --- likelihood-field laser model (ROS amcl) ---
+    laser_z_hit: float = Field(0.95, ge=0)
+    laser_z_rand: float = Field(0.05, ge=0)
+    laser_sigma_hit: float = Field(0.2, gt=0)  # metres
+    laser_likelihood_max_dist: float = Field(2.0, gt=0)  # metres; distances are clipped here
+    laser_max_range: float = Field(30.0, gt=0)  # metres; z_rand density is 1 / laser_max_range
+    laser_max_beams: int = Field(30, ge=1)  # the summed log-likelihood is scaled to this many independent beams
+    laser_point_stride: int = Field(50, ge=1)  # keep 1 point in this many (paper: 1 in 50)
+    # --- 2-D map ---
+    map_resolution: float = Field(0.1, gt=0)  # metres per cell
+    map_margin: float = Field(5.0, ge=0)  # metres of free border around the mapped points
+    map_z_min: float = -0.6  # height band in the sensor frame (metres): trunks and canopy, no ground
+    map_z_max: float = 2.5
+    map_min_hits: int = Field(2, ge=1)  # points a cell needs to be occupied
+    map_frame_stride: int = Field(1, ge=1)  # use every k-th frame of the mapping run
+    row_fill_m: float = Field(1.0, ge=0)  # closing radius that joins a row's trees into one "tree row" region
+    # --- ORCHNet loop proposals (paper: resampling draws from the loop candidates) ---
+    loop_top_n: int = Field(5, ge=1)  # database frames retrieved per query
+    loop_ratio: float = Field(0.1, ge=0, le=1)  # share of resampled particles drawn from the candidates
+    loop_sigma_xy: float = Field(0.3, ge=0)  # metres of noise around a candidate pose
+    loop_sigma_theta: float = Field(0.1, ge=0)  # radians of noise around a candidate heading
+    loop_temperature: float = Field(0.1, gt=0)  # softmax temperature on relative descriptor distance
+    loop_yaw_flip: bool = True  # also propose the opposite heading (rows are driven both ways)
+    loop_exclude_window: int = Field(0, ge=0)  # same-run databases: skip frames this close to the query
+    # --- simulated odometry (tests and quick checks) ---
+    sim_odom_trans_noise: float = Field(0.02, ge=0)  # std of the relative translation error per step
+    sim_odom_rot_noise: float = Field(0.005, ge=0)  # radians std per step
+    sim_odom_yaw_drift: float = Field(0.002, ge=0)  # radians of heading bias per metre travelled
+    sim_odom_scale: float = Field(1.0, gt=0)  # wheel-scale error (1.0 = none)
+    # --- kiss-icp odometry ---
+    kiss_max_range: float = Field(30.0, gt=0)
+    kiss_min_range: float = Field(1.0, ge=0)
+    kiss_voxel_size: float = Field(0.5, gt=0)
+    # --- experiment ---
+    odometry: Literal["kiss", "sim"] = "kiss"
+    init: Literal["global", "known"] = "global"
+    init_sigma_xy: float = Field(0.5, ge=0)  # known start: spread around the reference pose
+    init_sigma_theta: float = Field(0.1, ge=0)
+    converged_m: float = Field(2.0, gt=0)  # an estimate within this distance of the reference is "converged"
+    converged_frames: int = Field(5, ge=1)  # ... for this many consecutive frames
+    kidnap_at: int | None = Field(None, ge=0)  # frame at which the filter is kidnapped (None: no kidnapping)
+    kidnap_m: float = Field(15.0, ge=0)  # how far the particles are moved away at the kidnapping
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _check(self) -> "LocalizeConfig":
+        if self.min_particles > self.max_particles:
+            raise ValueError(f"min_particles ({self.min_particles}) > max_particles ({self.max_particles})")
+        if self.map_z_min >= self.map_z_max:
+            raise ValueError(f"map_z_min ({self.map_z_min}) must be below map_z_max ({self.map_z_max})")
+        return self

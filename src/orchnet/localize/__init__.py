@@ -1,0 +1,21 @@
+"""AMCL localisation on a 2-D orchard map, with ORCHNet (or any descriptor) loop proposals."""
+
+from orchnet.localize.amcl import Amcl, AmclStep
+from orchnet.localize.gridmap import GridMap, band_points, build_map, load_map, save_map
+from orchnet.localize.odometry import kiss_odometry, poses_to_se2, simulated_odometry
+from orchnet.localize.proposals import DescriptorProposer, LoopProposer
+
+__all__ = [
+    "Amcl",
+    "AmclStep",
+    "DescriptorProposer",
+    "GridMap",
+    "LoopProposer",
+    "band_points",
+    "build_map",
+    "kiss_odometry",
+    "load_map",
+    "poses_to_se2",
+    "save_map",
+    "simulated_odometry",
+]

@@ -1,0 +1,99 @@
+"""Localisation metrics: ATE, share of time inside a tree row, convergence and recovery times; trajectory files."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from orchnet.localize.gridmap import GridMap
+from orchnet.utils.io import atomic_write_text
+
+
+def position_errors(estimates: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(N,) planar distance in metres between estimated and reference positions (both (N, >=2), same map frame)."""
+    return np.hypot(estimates[:, 0] - reference[:, 0], estimates[:, 1] - reference[:, 1])
+
+
+def ate(errors: np.ndarray) -> tuple[float, float]:
+    """Translation ATE (RMSE, max) in metres of per-frame errors (N,); no alignment (estimates live in the map frame)."""
+    if len(errors) == 0:
+        return float("nan"), float("nan")
+    return float(np.sqrt(np.mean(errors**2))), float(errors.max())
+
+
+def converged_from(errors: np.ndarray, threshold: float, frames: int, start: int = 0) -> int | None:
+    """First frame f >= start with errors[f : f + frames] all below threshold (None if never)."""
+    good = np.asarray(errors[start:]) < threshold
+    if len(good) < frames:
+        return None
+    run = np.convolve(good.astype(np.int64), np.ones(frames, dtype=np.int64), mode="valid")
+    hit = np.flatnonzero(run == frames)
+    return int(start + hit[0]) if len(hit) else None
+
+
+def in_row_share(grid: GridMap, xy: np.ndarray, fill_m: float) -> float:
+    """Share of positions (N, >=2) inside the map's tree rows (GridMap.row_mask), i.e. driving through the trees."""
+    if len(xy) == 0:
+        return float("nan")
+    mask = grid.row_mask(fill_m)
+    return float(grid.lookup(mask, np.asarray(xy)[:, :2], False).mean())
+
+
+def summarize(estimates: np.ndarray, reference: np.ndarray, timestamps: np.ndarray, grid: GridMap,
+              threshold: float, frames: int, row_fill_m: float, kidnap_at: int | None = None) -> dict:
+    """All metrics of one trajectory (N, 3) against the reference (N, 3): a JSON-ready dict (seconds, metres)."""
+    err = position_errors(estimates, reference)
+    conv = converged_from(err, threshold, frames, 0)
+    end = kidnap_at if kidnap_at is not None else len(err)
+    out: dict = {
+        "frames": int(len(err)),
+        "ate_rmse_m": ate(err)[0],
+        "ate_max_m": ate(err)[1],
+        "converged_frame": conv,
+        "converge_time_s": None if conv is None else float(timestamps[conv] - timestamps[0]),
+    }
+    # after convergence (and before any kidnapping): the tracking accuracy
+    if conv is not None and conv < end:
+        out["ate_rmse_tracking_m"], out["ate_max_tracking_m"] = ate(err[conv:end])
+    else:
+        out["ate_rmse_tracking_m"] = out["ate_max_tracking_m"] = None
+    out["in_row_share"] = in_row_share(grid, estimates, row_fill_m)
+    if kidnap_at is not None:
+        rec = converged_from(err, threshold, frames, kidnap_at)
+        out["kidnap_frame"] = int(kidnap_at)
+        out["recovered_frame"] = rec
+        out["recovery_time_s"] = None if rec is None else float(timestamps[rec] - timestamps[kidnap_at])
+    out["final_error_m"] = float(err[-1]) if len(err) else float("nan")
+    return out
+
+
+def se2_to_matrices(poses: np.ndarray, z: np.ndarray | float = 0.0) -> np.ndarray:
+    """(N, 3) x, y, theta -> (N, 4, 4) homogeneous poses at height z."""
+    n = len(poses)
+    m = np.tile(np.eye(4), (n, 1, 1))
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1] = c, -s, s, c
+    m[:, 0, 3], m[:, 1, 3] = poses[:, 0], poses[:, 1]
+    m[:, 2, 3] = z
+    return m
+
+
+def write_kitti(path: str | os.PathLike, poses: np.ndarray) -> Path:
+    """KITTI pose file: one row-major 3x4 matrix per line from (N, 3) planar poses (z = 0)."""
+    m = se2_to_matrices(poses)[:, :3, :].reshape(len(poses), 12)
+    text = "".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in m)
+    atomic_write_text(path, text)
+    return Path(path)
+
+
+def write_tum(path: str | os.PathLike, timestamps: np.ndarray, poses: np.ndarray) -> Path:
+    """TUM trajectory file: `t x y z qx qy qz qw` per line from (N, 3) planar poses (z = 0, yaw-only quaternion)."""
+    half = poses[:, 2] / 2.0
+    lines = [
+        f"{t:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 {np.sin(h):.9f} {np.cos(h):.9f}\n"
+        for t, x, y, h in zip(timestamps, poses[:, 0], poses[:, 1], half)
+    ]
+    atomic_write_text(path, "".join(lines))
+    return Path(path)

@@ -1,0 +1,125 @@
+"""Loop proposals for AMCL: poses of the database frames a place-recognition descriptor retrieves for a query.
+
+Any source works as long as it follows `LoopProposer`: ORCHNet or a baseline network through
+`DescriptorProposer`, Scan Context, or an oracle in tests.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol, runtime_checkable
+
+import numpy as np
+
+from orchnet.errors import DataError
+
+
+@runtime_checkable
+class LoopProposer(Protocol):
+    """Anything that maps a query (frame index or (M, >=3) points) to candidate poses and scores."""
+
+    def propose(self, query: "int | np.ndarray") -> tuple[np.ndarray, np.ndarray]:
+        """(k, 3) candidate poses x, y (metres), theta (radians) and (k,) non-negative scores (higher = more likely)."""
+        ...
+
+
+def distance_scores(distances: np.ndarray, temperature: float) -> np.ndarray:
+    """(k,) ascending L2 descriptor distances -> (k,) scores summing to 1: softmax of -(d / d_best - 1) / temperature."""
+    d = np.asarray(distances, dtype=np.float64)
+    if len(d) == 0:
+        return d
+    best = max(float(d.min()), 1e-12)
+    z = -(d / best - 1.0) / temperature
+    w = np.exp(z - z.max())
+    return w / w.sum()
+
+
+class DescriptorProposer:
+    """Top-N retrieval by L2 over database descriptors (faiss flat index), returning the database poses.
+
+    `db_descriptors` (D, K), `db_poses` (D, 3) x, y, theta of the database frames; `query_descriptors`
+    (Q, K) precomputed per query frame (optional); `encoder` maps (M, >=3) points to a (K,)
+    descriptor for online use. `exclude_window` drops database frames within that many indices of
+    the query index (for a database built from the same run).
+    """
+
+    def __init__(
+        self,
+        db_descriptors: np.ndarray,
+        db_poses: np.ndarray,
+        query_descriptors: np.ndarray | None = None,
+        top_n: int = 5,
+        temperature: float = 0.1,
+        encoder: Callable[[np.ndarray], np.ndarray] | None = None,
+        exclude_window: int = 0,
+        use_faiss: bool = True,
+    ) -> None:
+        db = np.ascontiguousarray(db_descriptors, dtype=np.float32)
+        poses = np.asarray(db_poses, dtype=np.float64)
+        if db.ndim != 2 or len(db) == 0:
+            raise DataError(f"database descriptors: expected a non-empty (D, K) array, got shape {db.shape}")
+        if poses.shape != (len(db), 3):
+            raise DataError(f"database poses: expected shape ({len(db)}, 3) to match the descriptors, got {poses.shape}")
+        if query_descriptors is not None:
+            q = np.ascontiguousarray(query_descriptors, dtype=np.float32)
+            if q.ndim != 2 or q.shape[1] != db.shape[1]:
+                raise DataError(f"query descriptors: expected (Q, {db.shape[1]}), got shape {q.shape}")
+            self.query_descriptors: np.ndarray | None = q
+        else:
+            self.query_descriptors = None
+        if top_n < 1:
+            raise DataError(f"top_n must be >= 1, got {top_n}")
+        self.db = db
+        self.db_poses = poses
+        self.top_n = int(top_n)
+        self.temperature = float(temperature)
+        self.encoder = encoder
+        self.exclude_window = int(exclude_window)
+        self._index = None
+        if use_faiss:
+            try:
+                import faiss
+
+                self._index = faiss.IndexFlatL2(db.shape[1])
+                self._index.add(db)
+            except ImportError:  # numpy fallback below
+                self._index = None
+
+    def descriptor(self, query: "int | np.ndarray") -> np.ndarray:
+        """(K,) descriptor of a query frame index or of raw points (through the encoder)."""
+        if isinstance(query, (int, np.integer)):
+            if self.query_descriptors is None:
+                raise DataError("DescriptorProposer: a frame index needs query_descriptors")
+            if not 0 <= int(query) < len(self.query_descriptors):
+                raise IndexError(f"query index {query} out of range for {len(self.query_descriptors)} descriptors")
+            return self.query_descriptors[int(query)]
+        arr = np.asarray(query)
+        if arr.ndim == 1 and arr.shape[0] == self.db.shape[1]:
+            return arr.astype(np.float32)
+        if self.encoder is None:
+            raise DataError("DescriptorProposer: raw points need an encoder")
+        return np.asarray(self.encoder(arr), dtype=np.float32).reshape(-1)
+
+    def search(self, desc: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """L2 distances (k,) ascending and database indices (k,) of the k nearest descriptors."""
+        k = min(k, len(self.db))
+        q = np.ascontiguousarray(desc.reshape(1, -1), dtype=np.float32)
+        if self._index is not None:
+            d2, idx = self._index.search(q, k)
+            d2, idx = d2[0], idx[0]
+        else:
+            d2_all = ((self.db - q) ** 2).sum(axis=1)
+            idx = np.argpartition(d2_all, k - 1)[:k]
+            idx = idx[np.argsort(d2_all[idx], kind="stable")]
+            d2 = d2_all[idx]
+        return np.sqrt(np.maximum(d2, 0.0)).astype(np.float64), idx.astype(np.int64)
+
+    def propose(self, query: "int | np.ndarray") -> tuple[np.ndarray, np.ndarray]:
+        """Poses (k, 3) of the top-N database frames for the query and their scores (k,), best first."""
+        desc = self.descriptor(query)
+        extra = 2 * self.exclude_window + 1 if (self.exclude_window and isinstance(query, (int, np.integer))) else 0
+        dist, idx = self.search(desc, self.top_n + extra)
+        if extra:
+            keep = np.abs(idx - int(query)) > self.exclude_window
+            dist, idx = dist[keep], idx[keep]
+        dist, idx = dist[: self.top_n], idx[: self.top_n]
+        return self.db_poses[idx].copy(), distance_scores(dist, self.temperature)

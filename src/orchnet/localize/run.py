@@ -1,0 +1,135 @@
+"""Localisation experiments: plain AMCL and AMCL + loop proposals on the same query run, same seed."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from orchnet.localize.amcl import Amcl
+from orchnet.localize.gridmap import GridMap, band_points
+from orchnet.localize.metrics import summarize
+from orchnet.localize.odometry import wrap_angle
+from orchnet.localize.proposals import LoopProposer
+from orchnet.settings.localize import LocalizeConfig
+
+if TYPE_CHECKING:
+    from orchnet.data.sequence import Sequence
+
+
+@dataclass
+class FilterRun:
+    """Per-frame output of one AMCL run over a query sequence."""
+
+    name: str
+    estimates: np.ndarray  # (N, 3) x, y, theta in the map frame
+    updated: np.ndarray  # (N,) bool: the filter updated at this frame
+    n_particles: np.ndarray  # (N,) particles after the frame
+    n_injected: np.ndarray  # (N,) particles drawn from loop candidates at the frame
+    seconds: float  # wall time of the filter (descriptors and odometry not included)
+    metrics: dict = field(default_factory=dict)
+
+
+def subsample_points(points: np.ndarray, stride: int, rng: np.random.Generator) -> np.ndarray:
+    """Keep 1 point in `stride` (a random subset of that size, so ring order cannot alias)."""
+    n = len(points)
+    k = max(1, n // stride) if n else 0
+    if k >= n:
+        return points
+    return points[np.sort(rng.choice(n, size=k, replace=False))]
+
+
+def scan_points_2d(seq: "Sequence", cfg: LocalizeConfig, rng: np.random.Generator,
+                   progress: bool = False) -> list[np.ndarray]:
+    """For each frame: (m, 2) float64 sensor-frame x, y of band points, 1 in laser_point_stride."""
+    from orchnet.utils.progress import track
+
+    out = []
+    for i in track(range(len(seq)), "reading query scans", total=len(seq), enabled=progress):
+        pts = band_points(seq.scan(i), cfg.map_z_min, cfg.map_z_max, cfg.laser_max_range)
+        out.append(np.ascontiguousarray(subsample_points(pts, cfg.laser_point_stride, rng)[:, :2], dtype=np.float64))
+    return out
+
+
+def kidnap_offset(grid: GridMap, pose: np.ndarray, cfg: LocalizeConfig, rng: np.random.Generator) -> np.ndarray:
+    """(3,) jump applied to the belief: kidnap_m metres in a random direction that lands on free map, plus a random turn."""
+    free = grid.free
+    start = rng.uniform(0.0, 2.0 * np.pi)
+    for k in range(36):
+        phi = start + k * (2.0 * np.pi / 36)
+        d = np.array([cfg.kidnap_m * np.cos(phi), cfg.kidnap_m * np.sin(phi)])
+        if grid.lookup(free, (pose[:2] + d)[None, :], False)[0]:
+            return np.array([d[0], d[1], rng.uniform(-np.pi / 2, np.pi / 2)])
+    return np.array([cfg.kidnap_m, 0.0, 0.0])
+
+
+def run_filter(name: str, grid: GridMap, points: list[np.ndarray], odometry: np.ndarray, reference: np.ndarray,
+               cfg: LocalizeConfig, proposer: LoopProposer | None = None, progress: bool = False) -> FilterRun:
+    """AMCL over all frames: points[i] (m, 2) sensor frame, odometry (N, 3) any frame, reference (N, 3) map frame.
+
+    The seed, initialisation (`cfg.init`) and kidnapping (`cfg.kidnap_at`) come from cfg, so two runs
+    with the same cfg see identical random draws until their filters diverge.
+    """
+    from orchnet.utils.progress import track
+
+    n = len(points)
+    rng = np.random.default_rng(cfg.seed)
+    kid_rng = np.random.default_rng([cfg.seed, 7])
+    amcl = Amcl(grid, cfg, rng, proposer)
+    if cfg.init == "known":
+        amcl.init_pose(reference[0], cfg.init_sigma_xy, cfg.init_sigma_theta)
+    else:
+        amcl.init_global()
+    est = np.zeros((n, 3))
+    updated = np.zeros(n, dtype=bool)
+    counts = np.zeros(n, dtype=np.int64)
+    injected = np.zeros(n, dtype=np.int64)
+    t0 = time.perf_counter()
+    for i in track(range(n), f"AMCL ({name})", total=n, enabled=progress):
+        if cfg.kidnap_at is not None and i == cfg.kidnap_at:
+            amcl.kidnap(kidnap_offset(grid, reference[i], cfg, kid_rng))
+        step = amcl.step(odometry[i], points[i], query=i)
+        est[i] = step.estimate
+        updated[i] = step.updated
+        counts[i] = step.n_particles
+        injected[i] = step.n_injected
+    return FilterRun(name=name, estimates=est, updated=updated, n_particles=counts, n_injected=injected,
+                     seconds=time.perf_counter() - t0)
+
+
+def compare(grid: GridMap, points: list[np.ndarray], odometry: np.ndarray, reference: np.ndarray,
+            timestamps: np.ndarray, cfg: LocalizeConfig, proposer: LoopProposer, proposer_name: str = "orchnet",
+            progress: bool = False) -> dict[str, FilterRun]:
+    """Plain AMCL and AMCL + loop proposals with the same cfg (seed); each FilterRun gets its metrics."""
+    if not (len(points) == len(odometry) == len(reference) == len(timestamps)):
+        raise ValueError("points, odometry, reference and timestamps must have one entry per frame")
+    runs = {
+        "amcl": run_filter("amcl", grid, points, odometry, reference, cfg, None, progress),
+        f"amcl_{proposer_name}": run_filter(f"amcl+{proposer_name}", grid, points, odometry, reference, cfg,
+                                            proposer, progress),
+    }
+    for run in runs.values():
+        run.metrics = summarize(run.estimates, reference, timestamps, grid, cfg.converged_m, cfg.converged_frames,
+                                cfg.row_fill_m, cfg.kidnap_at)
+        run.metrics["filter_hz"] = float(run.updated.sum() / run.seconds) if run.seconds > 0 else None
+        run.metrics["mean_particles"] = float(run.n_particles.mean())
+    return runs
+
+
+def odometry_metrics(odom_world: np.ndarray, reference: np.ndarray, timestamps: np.ndarray, grid: GridMap,
+                     cfg: LocalizeConfig) -> dict:
+    """The dead-reckoning baseline: odometry anchored at the first reference pose, scored like a filter."""
+    m = summarize(odom_world, reference, timestamps, grid, cfg.converged_m, cfg.converged_frames, cfg.row_fill_m)
+    return {k: m[k] for k in ("frames", "ate_rmse_m", "ate_max_m", "in_row_share", "final_error_m")}
+
+
+def anchor_se2(odom: np.ndarray, first: np.ndarray) -> np.ndarray:
+    """(N, 3) odometry poses re-expressed so that frame 0 coincides with the pose `first` (3,)."""
+    from orchnet.localize.odometry import compose_se2, relative_se2
+
+    rel = relative_se2(odom[0], odom)
+    out = compose_se2(np.broadcast_to(first, rel.shape), rel)
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
