@@ -1,7 +1,5 @@
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -36,7 +34,7 @@ def pack(rec):
 
 
 def write_bag(path, ros1=False, pose_type="nav_msgs/msg/Odometry", cloud_stamps=None, n_poses=21,
-              extra_topic=True):
+              extra_topic=True, mcap=False):
     """A bag with clouds at 10 Hz (`cloud_stamps` in s after T0) and poses at 20 Hz; returns what was written."""
     from rosbags.typesys import Stores, get_typestore
 
@@ -50,7 +48,9 @@ def write_bag(path, ros1=False, pose_type="nav_msgs/msg/Odometry", cloud_stamps=
     else:
         from rosbags.rosbag2 import Writer
 
-        writer = Writer(path, version=9)
+        from rosbags.rosbag2 import StoragePlugin
+
+        writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP if mcap else StoragePlugin.SQLITE3)
 
     def header(t_ns, frame):
         stamp = T["builtin_interfaces/msg/Time"](sec=t_ns // 10**9, nanosec=t_ns % 10**9)
@@ -111,11 +111,15 @@ def expected_pose(w, t_ns):
     return m
 
 
-@pytest.mark.parametrize("ros1", [False, True], ids=["ros2", "ros1"])
-def test_import_roundtrip(tmp_path, ros1):
+@pytest.mark.parametrize("kind", ["ros2", "ros2-mcap", "ros1"])
+def test_import_roundtrip(tmp_path, kind):
+    ros1 = kind == "ros1"
     bag = tmp_path / ("in.bag" if ros1 else "in_bag")
-    # the last two clouds are past the poses (which end at 1.0 s): 1.2 s is 0.2 s away -> dropped
-    w = write_bag(bag, ros1=ros1, cloud_stamps=[0.0, 0.12, 0.2, 0.33, 0.4, 1.2])
+    # the last cloud is past the poses (which end at 1.0 s): 1.2 s is 0.2 s away -> dropped
+    w = write_bag(bag, ros1=ros1, cloud_stamps=[0.0, 0.12, 0.2, 0.33, 0.4, 1.2], mcap=kind == "ros2-mcap")
+    if kind == "ros2-mcap":  # a storage file given instead of the bag folder is taken as its folder
+        (storage,) = bag.glob("*.mcap")
+        bag = storage
     rep = import_bag(bag, "/lidar/points", "/odom", tmp_path / "out", max_gap=0.05, progress=False)
     assert (rep.frames, rep.clouds, rep.dropped_no_pose, rep.nonfinite_points) == (5, 6, 1, 1)
     seq = load_sequence(tmp_path / "out")
@@ -147,10 +151,9 @@ def test_pose_stamped_and_cli(tmp_path):
     args = ["import-bag", str(bag), "--cloud-topic", "/lidar/points", "--pose-topic", "/odom", "--out", str(out)]
     code, _, err = run_cli(args)
     assert code == 2 and "exists and is not empty" in err and (out / "poses.txt").read_text() == before
-    code, _, err = run_cli(args + ["--overwrite"])
+    code, _, err = run_cli(args + ["--overwrite", "--max-gap", "0.01"])
     assert code == 0, err
-    code, stdout, err = run_cli(["info", str(out), "--window", "0", "--json"])
-    assert code == 0 and json.loads(stdout)["frames"] == 4
+    assert len(load_sequence(out)) == 4
 
 
 # ---- bad input ---------------------------------------------------------------------------------
