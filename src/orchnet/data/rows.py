@@ -192,7 +192,7 @@ def find_rows(
     """
     if rows_file is not None:
         p = Path(rows_file)
-        p = p if p.is_absolute() or p.exists() else folder / p
+        p = folder / p if not p.is_absolute() and (folder / p).exists() else p
         if not p.is_file():
             raise DataError(f"{p}: row-label file not found")
         return read_rows_file(p, positions, allow_pickle), str(p)
