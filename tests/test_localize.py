@@ -61,14 +61,13 @@ def _path(step: float = 0.3) -> np.ndarray:
 def _scan(pose: np.ndarray, trees: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(M, 4) sensor-frame points: visible sides of 0.15 m trunks at several heights, plus ground."""
     rel = trees - pose[:2]
-    near = np.hypot(rel[:, 0], rel[:, 1]) < 15.0
-    pts = []
-    for tx, ty in trees[near]:
-        facing = np.arctan2(pose[1] - ty, pose[0] - tx)
-        a = facing + np.linspace(-1.0, 1.0, 7)
-        for z in np.linspace(-0.5, 1.5, 5):
-            pts.append(np.column_stack([tx + 0.15 * np.cos(a), ty + 0.15 * np.sin(a), np.full(7, z)]))
-    world = np.concatenate(pts) if pts else np.zeros((0, 3))
+    near = trees[np.hypot(rel[:, 0], rel[:, 1]) < 15.0]
+    facing = np.arctan2(pose[1] - near[:, 1], pose[0] - near[:, 0])
+    a = (facing[:, None] + np.linspace(-1.0, 1.0, 7)[None, :]).ravel()  # 7 points on the visible side
+    cx, cy = np.repeat(near[:, 0], 7), np.repeat(near[:, 1], 7)
+    z = np.linspace(-0.5, 1.5, 5)  # 5 heights
+    world = np.column_stack([np.tile(cx + 0.15 * np.cos(a), 5), np.tile(cy + 0.15 * np.sin(a), 5),
+                             np.repeat(z, len(a))])
     world[:, :2] += rng.normal(0, 0.02, (len(world), 2))
     ground = np.column_stack([pose[0] + rng.uniform(-10, 10, 300), pose[1] + rng.uniform(-10, 10, 300),
                               np.full(300, -1.2)])
@@ -337,9 +336,9 @@ def test_loop_proposals_recover_from_kidnapping_where_plain_amcl_does_not(world)
     runs = compare(grid, pts, _odometry(world), path, seq.timestamps, cfg, OracleProposer(path), "oracle")
     plain, loop = runs["amcl"].metrics, runs["amcl_oracle"].metrics
     assert plain["converged_frame"] == 0 and loop["converged_frame"] == 0
-    assert plain["recovered_frame"] is None
+    assert plain["recovered_frame"] is None and plain["localized_share"] < 0.4  # 120 of 361 frames before it
     assert loop["recovered_frame"] is not None and loop["recovery_time_s"] < 5.0
-    assert loop["ate_rmse_m"] < plain["ate_rmse_m"]
+    assert loop["ate_rmse_m"] < plain["ate_rmse_m"] and loop["localized_share"] > 0.9
 
 
 def test_loop_proposals_converge_from_global_start_where_plain_amcl_does_not(world):
@@ -347,9 +346,11 @@ def test_loop_proposals_converge_from_global_start_where_plain_amcl_does_not(wor
     cfg = world["cfg"].model_copy(update={"init": "global", "max_particles": 200, "min_particles": 100})
     pts = scan_points_2d(seq, cfg, np.random.default_rng(0))
     runs = compare(grid, pts, _odometry(world), path, seq.timestamps, cfg, OracleProposer(path), "oracle")
-    plain, loop = runs["amcl"].metrics["converged_frame"], runs["amcl_oracle"].metrics["converged_frame"]
-    assert plain is None or plain > 100  # 200 particles over ~1400 m2 of map: no particle starts close
-    assert loop is not None and loop < 20
+    plain, loop = runs["amcl"].metrics, runs["amcl_oracle"].metrics
+    # 200 particles over ~1400 m2 of map: none starts close, the set locks onto a look-alike place
+    assert plain["localized_share"] < 0.3 and plain["final_error_m"] > 5.0
+    assert loop["converged_frame"] is not None and loop["converged_frame"] < 20
+    assert loop["localized_share"] > 0.9 and loop["final_error_m"] < 1.0
     assert runs["amcl_oracle"].n_injected.sum() > 0 and runs["amcl"].n_injected.sum() == 0
 
 

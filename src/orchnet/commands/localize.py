@@ -1,7 +1,138 @@
+"""`orchnet localize`: plain AMCL vs AMCL + ORCHNet loop proposals on one query run."""
+
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Optional
+
 import typer
+
+_ROWS = [
+    ("ATE RMSE [m]", "ate_rmse_m", "{:.2f}"),
+    ("ATE max [m]", "ate_max_m", "{:.2f}"),
+    ("ATE RMSE after convergence [m]", "ate_rmse_tracking_m", "{:.2f}"),
+    ("time localised (error < converged_m) [%]", "localized_share", "pct"),
+    ("time in a tree row [%]", "in_row_share", "pct"),
+    ("converged after [s]", "converge_time_s", "{:.1f}"),
+    ("recovered after kidnapping [s]", "recovery_time_s", "{:.1f}"),
+    ("final error [m]", "final_error_m", "{:.2f}"),
+    ("mean particles", "mean_particles", "{:.0f}"),
+    ("filter rate [updates/s]", "filter_hz", "{:.0f}"),
+]
+
+
+def _fmt(value, fmt: str, missing: str) -> str:
+    if value is None:
+        return missing
+    if fmt == "pct":
+        return f"{100.0 * value:.1f}"
+    return fmt.format(value)
 
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the app."""
+
+    @app.command()
+    def localize(
+        map_run: Path = typer.Option(..., "--map-run", help="Run whose scans and reference poses build the map and the descriptor database."),
+        query_run: Path = typer.Option(..., "--query-run", help="Run to localise (its reference poses are only used for scoring)."),
+        checkpoint: Path = typer.Option(..., "--checkpoint", help="Trained model (file or run folder) that proposes loops."),
+        odometry: Optional[str] = typer.Option(None, "--odometry", help="kiss (kiss-icp LiDAR odometry) or sim (noisy reference increments)."),
+        init: Optional[str] = typer.Option(None, "--init", help="global (unknown start) or known (start at the reference pose)."),
+        kidnap_at: Optional[int] = typer.Option(None, "--kidnap-at", help="Query frame at which the belief is moved kidnap_m metres away."),
+        map_range: Optional[str] = typer.Option(None, "--map-range", help="START:STOP frames of the map run to use (e.g. 0:800)."),
+        query_range: Optional[str] = typer.Option(None, "--query-range", help="START:STOP frames of the query run to use (e.g. 800:)."),
+        map_file: Optional[Path] = typer.Option(None, "--map", help="Use this saved map (YAML) instead of building one."),
+        out: Path = typer.Option(Path("runs/localize"), "--out", help="Folder for trajectories, map, results.json."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder."),
+        plot: Optional[Path] = typer.Option(None, "--plot", help="Write trajectories.png into this folder."),
+        preset: str = typer.Option("quick", "--preset", help="Config preset: tiny, quick or paper."),
+        config: Optional[Path] = typer.Option(None, "--config", help="YAML file with config overrides."),
+        seed: Optional[int] = typer.Option(None, "--seed", help="Seed of both filters (same for both)."),
+        particles: Optional[int] = typer.Option(None, "--particles", help="localize.max_particles."),
+        as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+    ) -> None:
+        """Localise a query run on a map run with plain AMCL and with AMCL + ORCHNet loop proposals."""
+        import numpy as np
+
+        from orchnet.config import load_config, save_config
+        from orchnet.data import load_sequence
+        from orchnet.errors import ConfigError, DataError
+        from orchnet.localize.gridmap import load_map, save_map
+        from orchnet.localize.metrics import write_kitti, write_tum
+        from orchnet.localize.run import checkpoint_proposer, parse_range, run_experiment
+        from orchnet.utils.io import atomic_dir, atomic_write_text
+
+        cfg = load_config(preset, config, {
+            "localize.odometry": odometry, "localize.init": init, "localize.kidnap_at": kidnap_at,
+            "localize.seed": seed, "localize.max_particles": particles,
+        })
+        lc = cfg.localize
+        if lc.min_particles > lc.max_particles:
+            lc = lc.model_copy(update={"min_particles": lc.max_particles})
+        progress = not as_json
+        # cheap checks first: a bad flag must not cost a descriptor pass
+        if out.exists() and (out.is_file() or (any(out.iterdir()) and not overwrite)):
+            raise DataError(f"{out}: output folder exists and is not empty (pass --overwrite to replace it)"
+                            if out.is_dir() else f"{out}: --out must be a folder")
+        map_seq = load_sequence(map_run)
+        query_seq = load_sequence(query_run)
+        map_seq = map_seq.subset(parse_range(map_range, len(map_seq), "--map-range"))
+        query_seq = query_seq.subset(parse_range(query_range, len(query_seq), "--query-range"))
+        if lc.kidnap_at is not None and not 0 < lc.kidnap_at < len(query_seq):
+            raise ConfigError(f"kidnap_at {lc.kidnap_at}: expected a frame in 1..{len(query_seq) - 1} of the query run")
+        grid = load_map(map_file) if map_file is not None else None
+        proposer, info = checkpoint_proposer(checkpoint, map_seq, query_seq, lc, progress=progress)
+        result = run_experiment(map_seq, query_seq, lc, proposer, "orchnet", grid=grid, progress=progress)
+        summary = result["summary"]
+        summary.update({"map_run": str(map_run), "query_run": str(query_run), "map_range": map_range,
+                        "query_range": query_range, "proposer": info, "preset": preset})
+        files = []
+        with atomic_dir(out, overwrite=overwrite) as tmp:
+            save_map(result["grid"], tmp / "map.yaml")
+            ts = query_seq.timestamps
+            tracks = {"reference": result["reference"], "odometry": result["odometry"]}
+            tracks.update({k: r.estimates for k, r in result["runs"].items()})
+            for name, poses in tracks.items():
+                write_kitti(tmp / f"{name}.kitti", poses)
+                write_tum(tmp / f"{name}.tum", ts, poses)
+            np.savetxt(tmp / "timestamps.txt", ts, fmt="%.6f")
+            save_config(cfg.model_copy(update={"localize": lc}), tmp)
+            files = sorted(p.name for p in tmp.iterdir())
+            summary["files"] = [str(out / f) for f in files]
+            atomic_write_text(tmp / "results.json", json.dumps(summary, indent=2))
+        summary["files"].append(str(out / "results.json"))
+        if plot is not None:
+            from orchnet.localize.plots import plot_trajectories
+
+            title = f"{query_run.name} on map {map_run.name} ({lc.odometry} odometry, {lc.init} start)"
+            png = plot_trajectories(plot / "trajectories.png", result["grid"], result["reference"], result["odometry"],
+                                    {"AMCL": result["runs"]["amcl"].estimates,
+                                     "AMCL + ORCHNet": result["runs"]["amcl_orchnet"].estimates},
+                                    title=title, kidnap_at=lc.kidnap_at)
+            summary["plot"] = str(png)
+        if as_json:
+            typer.echo(json.dumps(summary))
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"localisation: {query_run} on {map_run} ({summary['frames']} frames, "
+                            f"{lc.odometry} odometry, {lc.init} start"
+                            + (f", kidnapped at frame {lc.kidnap_at})" if lc.kidnap_at is not None else ")"))
+        table.add_column("metric")
+        from rich.markup import escape
+        for col in ("odometry", "AMCL", "AMCL + ORCHNet"):
+            table.add_column(col, justify="right")
+        for label, key, fmt in _ROWS:
+            if key in ("recovery_time_s",) and lc.kidnap_at is None:
+                continue
+            odo = summary["odometry"].get(key)
+            table.add_row(escape(label), _fmt(odo, fmt, "-"), _fmt(summary["amcl"].get(key), fmt, "never"),
+                          _fmt(summary["amcl_orchnet"].get(key), fmt, "never"))
+        console = Console()
+        console.print(table)
+        console.print(f"reference in a tree row: {100 * summary['reference_in_row_share']:.1f} % (map check); "
+                      f"{summary['points_per_update']:.0f} points per update")
+        typer.echo(f"wrote {out}" + (f" and {summary['plot']}" if "plot" in summary else ""))

@@ -51,6 +51,7 @@ def summarize(estimates: np.ndarray, reference: np.ndarray, timestamps: np.ndarr
         "frames": int(len(err)),
         "ate_rmse_m": ate(err)[0],
         "ate_max_m": ate(err)[1],
+        "localized_share": float(np.mean(err < threshold)) if len(err) else float("nan"),
         "converged_frame": conv,
         "converge_time_s": None if conv is None else float(timestamps[conv] - timestamps[0]),
     }

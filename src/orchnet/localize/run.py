@@ -10,7 +10,7 @@ import numpy as np
 
 from orchnet.localize.amcl import Amcl
 from orchnet.localize.gridmap import GridMap, band_points
-from orchnet.localize.metrics import summarize
+from orchnet.localize.metrics import in_row_share, summarize
 from orchnet.localize.odometry import wrap_angle
 from orchnet.localize.proposals import LoopProposer
 from orchnet.settings.localize import LocalizeConfig
@@ -133,3 +133,88 @@ def anchor_se2(odom: np.ndarray, first: np.ndarray) -> np.ndarray:
     out = compose_se2(np.broadcast_to(first, rel.shape), rel)
     out[:, 2] = wrap_angle(out[:, 2])
     return out
+
+
+def parse_range(text: str | None, n: int, what: str) -> np.ndarray:
+    """Frame indices from a Python-style 'start:stop' slice of n frames (None: all)."""
+    from orchnet.errors import ConfigError
+
+    if text is None or text.strip() in ("", ":"):
+        return np.arange(n)
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise ConfigError(f"{what} '{text}': expected START:STOP frame indices (either may be empty)")
+    try:
+        start = int(parts[0]) if parts[0].strip() else None
+        stop = int(parts[1]) if parts[1].strip() else None
+    except ValueError:
+        raise ConfigError(f"{what} '{text}': START and STOP must be integers") from None
+    idx = np.arange(n)[slice(start, stop)]
+    if len(idx) < 2:
+        raise ConfigError(f"{what} '{text}' selects {len(idx)} of {n} frames: expected at least 2")
+    return idx
+
+
+def checkpoint_proposer(checkpoint, map_seq: "Sequence", query_seq: "Sequence", cfg: LocalizeConfig,
+                        progress: bool = False) -> tuple[LoopProposer, dict]:
+    """DescriptorProposer from a trained checkpoint: descriptors of every map (database) and query frame."""
+    from orchnet.localize.odometry import poses_to_se2
+    from orchnet.localize.proposals import DescriptorProposer
+    from orchnet.train.checkpoint import load_checkpoint
+    from orchnet.train.describe import compute_descriptors
+
+    model, model_config = load_checkpoint(checkpoint)
+    t0 = time.perf_counter()
+    db = compute_descriptors(model, map_seq, model_config.model, progress=progress, description="map descriptors")
+    q = compute_descriptors(model, query_seq, model_config.model, progress=progress, description="query descriptors")
+    seconds = time.perf_counter() - t0
+    prop = DescriptorProposer(db, poses_to_se2(map_seq.poses), q, top_n=cfg.loop_top_n,
+                              temperature=cfg.loop_temperature, exclude_window=cfg.loop_exclude_window)
+    info = {"checkpoint": str(checkpoint), "backbone": model_config.model.backbone,
+            "aggregator": model_config.model.aggregator, "descriptor_dim": int(db.shape[1]),
+            "descriptor_ms_per_frame": 1000.0 * seconds / (len(map_seq) + len(query_seq))}
+    return prop, info
+
+
+def run_experiment(map_seq: "Sequence", query_seq: "Sequence", cfg: LocalizeConfig, proposer: LoopProposer,
+                   proposer_name: str = "orchnet", grid: GridMap | None = None, progress: bool = False) -> dict:
+    """Map, odometry and both filters for one query run; returns {"grid", "reference", "odometry", "runs", "summary"}."""
+    from orchnet.localize.gridmap import build_map
+    from orchnet.localize.odometry import kiss_odometry, poses_to_se2, simulated_odometry
+
+    if cfg.kidnap_at is not None and not 0 < cfg.kidnap_at < len(query_seq):
+        from orchnet.errors import ConfigError
+
+        raise ConfigError(f"kidnap_at {cfg.kidnap_at}: expected a frame in 1..{len(query_seq) - 1} of the query run")
+    t0 = time.perf_counter()
+    if grid is None:
+        grid = build_map(map_seq, cfg, progress=progress)
+    t_map = time.perf_counter() - t0
+    reference = poses_to_se2(query_seq.poses)
+    t0 = time.perf_counter()
+    if cfg.odometry == "kiss":
+        odom = poses_to_se2(kiss_odometry(query_seq, cfg, progress=progress))
+    else:
+        odom = simulated_odometry(reference, cfg, np.random.default_rng([cfg.seed, 11]))
+    t_odom = time.perf_counter() - t0
+    points = scan_points_2d(query_seq, cfg, np.random.default_rng([cfg.seed, 13]), progress=progress)
+    runs = compare(grid, points, odom, reference, query_seq.timestamps, cfg, proposer, proposer_name, progress)
+    odom_world = anchor_se2(odom, reference[0])
+    summary = {
+        "frames": int(len(query_seq)),
+        "odometry_mode": cfg.odometry,
+        "init": cfg.init,
+        "kidnap_at": cfg.kidnap_at,
+        "seed": cfg.seed,
+        "map_cells": list(grid.shape),
+        "map_resolution_m": grid.resolution,
+        "points_per_update": float(np.mean([len(p) for p in points])),
+        "map_seconds": t_map,
+        "odometry_seconds": t_odom,
+        # sanity check of the tree-row mask: the reference drives the lanes, so this should be ~0
+        "reference_in_row_share": in_row_share(grid, reference, cfg.row_fill_m),
+        "odometry": odometry_metrics(odom_world, reference, query_seq.timestamps, grid, cfg),
+    }
+    for key, run in runs.items():
+        summary[key] = run.metrics
+    return {"grid": grid, "reference": reference, "odometry": odom_world, "runs": runs, "summary": summary}
