@@ -237,3 +237,21 @@ def test_topk_matches_stable_sort():
         assert idx[j, : len(ref)].tolist() == ref.tolist()
         assert np.all(idx[j, len(ref):] == -1) and np.all(np.isinf(dist[j, len(ref):]))
         assert dist[j, : len(ref)] == pytest.approx(np.sort(d)[:7])
+
+
+def test_float32_pass_with_exact_refinement_matches_direct_differences():
+    # Near-duplicates closer than float32 can resolve: the refinement must decide them in float64.
+    rng = np.random.default_rng(7)
+    n = 200
+    t = np.linspace(0, 4 * np.pi, n)
+    gt = loop_ground_truth(np.c_[10 * np.cos(t), 10 * np.sin(t), np.zeros(n)], r_th=3.0, window=10)
+    base = rng.standard_normal((8, 64)) * 100.0
+    desc = base[rng.integers(0, 8, n)] + rng.normal(0, 1e-5, (n, 64)) * (rng.random((n, 1)) < 0.7)
+    fast = evaluate_retrieval(desc, gt)
+    brute = {}
+    for a, pos in zip(gt.anchors, gt.positives):
+        d = ((desc[: a - 10] - desc[a]) ** 2).sum(axis=1)
+        neg = np.ones(a - 10, bool)
+        neg[pos] = False
+        brute[int(a)] = 1 + int(np.count_nonzero(neg & (d <= d[pos].min())))
+    assert dict(zip(fast.anchors.tolist(), fast.ranks.tolist())) == brute

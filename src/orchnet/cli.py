@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "orchnet.commands.models",
     "orchnet.commands.train",
     "orchnet.commands.localize",
+    "orchnet.commands.evaluation",
 )
 
 

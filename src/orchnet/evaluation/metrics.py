@@ -8,7 +8,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.special import gammaln
 
 #: recall@N values reported as `RetrievalResult.recall` (paper, section IV-B).
 TOP_N = (1, 5, 10, 25)
@@ -40,6 +39,8 @@ def recall_curve(ranks: np.ndarray, n_max: int = CURVE_MAX) -> np.ndarray:
 
 def _log_comb(n: np.ndarray, k: np.ndarray) -> np.ndarray:
     """log C(n, k) for 0 <= k <= n, elementwise, through log-gamma."""
+    from scipy.special import gammaln  # imported here: scipy.special costs ~0.5 s at CLI start-up
+
     return gammaln(n + 1.0) - gammaln(k + 1.0) - gammaln(n - k + 1.0)
 
 

@@ -152,6 +152,10 @@ def evaluate_distances(
     always a false positive); "anchors" uses the anchor queries only. `top1_transform` maps the
     top-1 distances to the scale the PR thresholds are reported in (e.g. sqrt of squared L2).
     """
+    # recall@1 is always reported: the tables and the paper's headline number need it.
+    top_n = tuple(sorted({1, *(int(n) for n in top_n)}))
+    if top_n[0] < 1:
+        raise DataError(f"top_n: expected positive N values, got {list(top_n)}")
     if pr_queries not in PR_QUERIES:
         raise DataError(f"pr_queries: expected one of {', '.join(PR_QUERIES)}, got {pr_queries!r}")
     n_frames = gt.n_frames
@@ -191,6 +195,10 @@ def evaluate_distances(
     pos_starts = np.r_[0, np.cumsum(pos_counts)[:-1]]
     pos_flat = np.concatenate(pos)
 
+    # A provider may compute fast approximate distances with a per-query error bound
+    # (`tolerance`) and an `exact` pairwise function; only entries near a decision are recomputed.
+    tolerance = getattr(distance_rows, "tolerance", None)
+    exact = getattr(distance_rows, "exact", None)
     start = 0
     while start < len(q_frames):
         # Chunks grow until rows x (largest database) reaches chunk_elems; sorted ends make this tight.
@@ -199,12 +207,28 @@ def evaluate_distances(
             stop += 1
         qf, qe = q_frames[start:stop], q_ends[start:stop]
         width = int(qe.max())
-        d = np.asarray(distance_rows(qf, qe), dtype=np.float64)[:, :width]
+        d = np.asarray(distance_rows(qf, qe))[:, :width]
         if d.shape != (len(qf), width):
             raise DataError(f"distance rows: expected shape {(len(qf), width)}, got {d.shape}")
         d = d.copy() if not d.flags.writeable else d
         d[np.arange(width)[None, :] >= qe[:, None]] = np.inf
-        top1[start:stop] = d.min(axis=1)
+        if tolerance is None:
+            tol = np.zeros(len(qf))
+
+            def exact_at(r: np.ndarray, c: np.ndarray) -> np.ndarray:
+                return d[r, c].astype(np.float64)
+        else:
+            tol = np.asarray(tolerance(qf), dtype=np.float64)
+
+            def exact_at(r: np.ndarray, c: np.ndarray) -> np.ndarray:
+                return exact(qf[r], c)
+
+        # Top-1: only entries within 2 tol of the approximate minimum can be the exact minimum.
+        amin = d.min(axis=1).astype(np.float64)
+        r, c = np.nonzero(d <= _round_up(amin + 2 * tol, d.dtype)[:, None])
+        best = np.full(len(qf), np.inf)
+        np.minimum.at(best, r, exact_at(r, c))
+        top1[start:stop] = best
 
         rows = np.nonzero(q_is_anchor[start:stop])[0]
         if len(rows):
@@ -212,14 +236,29 @@ def evaluate_distances(
             cnt = pos_counts[aid]
             rep_rows = np.repeat(rows, cnt)
             cols = np.concatenate([pos_flat[pos_starts[a]:pos_starts[a] + c] for a, c in zip(aid, cnt)])
-            dpos = d[rep_rows, cols]
             seg = np.r_[0, np.cumsum(cnt)[:-1]]
-            dmin = np.minimum.reduceat(dpos, seg)
-            pos_le = np.add.reduceat((dpos <= np.repeat(dmin, cnt)).astype(np.int64), seg)
-            all_le = np.count_nonzero(d[rows] <= dmin[:, None], axis=1)
-            r = all_le - pos_le + 1
-            ranks[aid] = r
-            top1_ok[start + rows] = r == 1
+            rtol = np.repeat(tol[rows], cnt)
+            dpos = d[rep_rows, cols].astype(np.float64)
+            # Exact distances of the positives that can be the closest one.
+            cand = dpos <= np.repeat(np.minimum.reduceat(dpos, seg), cnt) + 2 * rtol
+            dpos_ex = np.full(len(dpos), np.inf)
+            dpos_ex[cand] = exact_at(rep_rows[cand], cols[cand])
+            dmin = np.minimum.reduceat(dpos_ex, seg)
+            pos_le = np.add.reduceat((dpos_ex <= np.repeat(dmin, cnt)).astype(np.int64), seg)
+            # Entries certainly closer than dmin, plus the exact check of the ambiguous band.
+            # Thresholds rounded outwards to d's dtype: comparisons stay in float32, still rigorous.
+            lo = _round_down(dmin - tol[rows], d.dtype)[:, None]
+            hi = _round_up(dmin + tol[rows], d.dtype)[:, None]
+            sub = d if len(rows) == len(d) else d[rows]
+            all_le = np.count_nonzero(sub < lo, axis=1)
+            if tolerance is None:
+                all_le += np.count_nonzero(sub == dmin[:, None], axis=1)
+            else:
+                ar, ac = np.nonzero((sub >= lo) & (sub <= hi))
+                np.add.at(all_le, ar, exact_at(rows[ar], ac) <= dmin[ar])
+            rk = all_le - pos_le + 1
+            ranks[aid] = rk
+            top1_ok[start + rows] = rk == 1
         start = stop
 
     curve = metrics.recall_curve(ranks, metrics.CURVE_MAX)
@@ -253,6 +292,18 @@ def evaluate_distances(
     )
 
 
+def _round_up(x: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """Smallest values of `dtype` that are >= x."""
+    y = np.asarray(x).astype(dtype)
+    return np.where(y < x, np.nextafter(y, np.asarray(np.inf, dtype)), y)
+
+
+def _round_down(x: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """Largest values of `dtype` that are <= x."""
+    y = np.asarray(x).astype(dtype)
+    return np.where(y > x, np.nextafter(y, np.asarray(-np.inf, dtype)), y)
+
+
 def _check_descriptors(descriptors: np.ndarray, n_frames: int, name: str = "descriptors") -> np.ndarray:
     x = np.asarray(descriptors)
     if x.ndim != 2 or x.shape[0] != n_frames or x.shape[1] < 1:
@@ -265,8 +316,45 @@ def _check_descriptors(descriptors: np.ndarray, n_frames: int, name: str = "desc
     return x
 
 
+class L2Distances:
+    """Squared L2 distance rows: a float32 GEMM (||a||^2 + ||b||^2 - 2 a.b) with a rigorous error
+    bound, and exact float64 distances (direct differences) for the entries near a decision."""
+
+    def __init__(self, descriptors: np.ndarray) -> None:
+        self.x64 = np.ascontiguousarray(descriptors, dtype=np.float64)
+        self.x32 = self.x64.astype(np.float32)
+        self.sq64 = np.einsum("ij,ij->i", self.x64, self.x64)
+        self.sq32 = self.sq64.astype(np.float32)
+        k = self.x64.shape[1]
+        u = float(np.finfo(np.float32).eps) / 2
+        # |float32 result - exact| <= (gamma_K + 7u)(|a|^2 + |b|^2); twice that for margin.
+        self._rel = 2.0 * (k + 8) * u
+        self._max_sq = float(self.sq64.max()) if len(self.sq64) else 0.0
+
+    def __call__(self, q: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        width = int(ends.max())
+        d = self.x32[q] @ self.x32[:width].T
+        d *= -2.0
+        d += self.sq32[q, None]
+        d += self.sq32[None, :width]
+        np.maximum(d, 0.0, out=d)
+        return d
+
+    def tolerance(self, q: np.ndarray) -> np.ndarray:
+        """(Q,) bound on the error of a row's float32 entries."""
+        return self._rel * (self.sq64[q] + self._max_sq) + 1e-30
+
+    def exact(self, qi: np.ndarray, li: np.ndarray, block: int = 8192) -> np.ndarray:
+        """Squared distances of the frame pairs (qi[n], li[n]) from float64 differences."""
+        out = np.empty(len(qi))
+        for a in range(0, len(qi), block):
+            diff = self.x64[qi[a:a + block]] - self.x64[li[a:a + block]]
+            out[a:a + block] = np.einsum("ij,ij->i", diff, diff)
+        return out
+
+
 def l2_distance_rows(descriptors: np.ndarray, dtype: type = np.float64) -> DistanceRows:
-    """Squared L2 distances through ||a||^2 + ||b||^2 - 2 a.b (one GEMM per chunk)."""
+    """Plain squared L2 distance rows in `dtype` through ||a||^2 + ||b||^2 - 2 a.b (one GEMM per chunk)."""
     x = np.ascontiguousarray(descriptors, dtype=dtype)
     sq = np.einsum("ij,ij->i", x, x)
 
@@ -294,10 +382,12 @@ def evaluate_retrieval(
     """Score (N, K) descriptors with the growing-database protocol; window defaults to gt.window.
 
     `anchors` restricts the queries to a subset of gt.anchors (e.g. the 40 % test split). Ranking is
-    by L2 distance (squared distances in float64); PR thresholds are plain L2 distances.
+    by L2 distance: a float32 GEMM pass, then exact float64 distances for every entry within its
+    error bound of a decision, so the result equals an all-float64 evaluation. PR thresholds are
+    plain L2 distances.
     """
     x = _check_descriptors(descriptors, gt.n_frames)
-    res = evaluate_distances(l2_distance_rows(x), gt, window=window, anchors=anchors, top_n=top_n,
+    res = evaluate_distances(L2Distances(x), gt, window=window, anchors=anchors, top_n=top_n,
                              pr_queries=pr_queries, chunk_elems=chunk_elems, top1_transform=np.sqrt)
     res.meta.update({"method": "l2", "dim": int(x.shape[1])})
     return res

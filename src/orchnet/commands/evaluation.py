@@ -1,0 +1,171 @@
+"""Evaluation commands: eval-descriptors (score any method's descriptors) and eval-scancontext."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+
+def _ground_truth(seq: Any, dataset: Path, preset: Optional[str], r_th: Optional[float],
+                  window: Optional[int], warmup: Optional[int]):
+    """Loop ground truth from the gt section of the preset (flag > dataset meta 'preset' > paper)."""
+    from orchnet.config import PRESETS, load_config
+    from orchnet.groundtruth import loop_ground_truth
+
+    if preset is None:
+        meta_preset = seq.meta.get("preset") if isinstance(seq.meta, dict) else None
+        preset = meta_preset if meta_preset in PRESETS else "paper"
+    cfg = load_config(preset, overrides={"gt.r_th": r_th, "gt.window": window, "gt.warmup": warmup})
+    gt = loop_ground_truth(seq.positions, seq.rows, r_th=cfg.gt.r_th, window=cfg.gt.window, warmup=cfg.gt.warmup)
+    return gt, cfg, preset
+
+
+def _read_anchor_file(path: Path, gt: Any):
+    """Anchor frames, one integer a line ('#' comments allowed), each checked against the ground truth."""
+    import numpy as np
+
+    from orchnet.errors import DataError
+
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise DataError(f"{path}: anchor file not found") from None
+    frames = []
+    anchor_set = set(gt.anchors.tolist())
+    for lineno, line in enumerate(lines, 1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        try:
+            frame = int(text)
+        except ValueError:
+            raise DataError(f"{path}:{lineno}: expected one integer frame index, got {text!r}") from None
+        if frame not in anchor_set:
+            raise DataError(f"{path}:{lineno}: frame {frame} is not an anchor of the ground truth "
+                            f"(r_th={gt.r_th:g} m, window={gt.window}, {len(gt.anchors)} anchors)")
+        frames.append(frame)
+    if not frames:
+        raise DataError(f"{path}: no anchor frames listed (expected one integer a line)")
+    return np.array(frames, dtype=np.int64)
+
+
+def _load_descriptors(path: Path, n_frames: int, dataset: Path):
+    import numpy as np
+
+    from orchnet.errors import DataError
+
+    if not path.is_file():
+        raise DataError(f"{path}: descriptor file not found")
+    try:
+        desc = np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        raise DataError(f"{path}: not a plain .npy array ({exc}); expected shape ({n_frames}, K)") from None
+    if not isinstance(desc, np.ndarray):
+        raise DataError(f"{path}: expected one .npy array of shape ({n_frames}, K), got an archive")
+    if desc.ndim != 2 or desc.shape[0] != n_frames or desc.shape[1] < 1:
+        raise DataError(f"{path}: expected descriptors of shape ({n_frames}, K) for the {n_frames} frames "
+                        f"of {dataset}, got {desc.shape}")
+    if not np.issubdtype(desc.dtype, np.number):
+        raise DataError(f"{path}: expected a numeric array of shape ({n_frames}, K), got dtype {desc.dtype}")
+    bad = ~np.isfinite(desc).all(axis=1)
+    if bad.any():
+        raise DataError(f"{path}: row {int(np.argmax(bad))} has NaN or inf values")
+    return desc
+
+
+def _emit(result: Any, name: str, info: dict[str, Any], as_json: bool, out: Optional[Path]) -> None:
+    from orchnet.evaluation.report import ANY_BACKBONE, rich_result_table, write_tables
+
+    result.meta.update(info)
+    payload = result.to_dict()
+    if out is not None:
+        from orchnet.utils.io import atomic_write_text
+
+        paths = write_tables({name: {ANY_BACKBONE: result}}, out, title=f"{name} on {info['dataset']}")
+        metrics = out / "metrics.json"
+        atomic_write_text(metrics, json.dumps(result.to_dict(include_pr=True, include_ranks=True), indent=2) + "\n")
+        payload["written"] = [str(p) for p in [*paths.values(), metrics]]
+    if as_json:
+        typer.echo(json.dumps(payload))
+        return
+    from rich.console import Console
+
+    gt = info["gt"]
+    Console().print(rich_result_table(
+        result, title=f"{name} on {info['dataset']} (r_th={gt['r_th']:g} m, window={gt['window']}, "
+                      f"preset {info['preset']})"))
+    for p in payload.get("written", []):
+        typer.echo(f"wrote {p}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the evaluation commands to the app."""
+
+    @app.command("eval-descriptors")
+    def eval_descriptors(
+        descriptors: Path = typer.Option(..., "--descriptors", help="(N, K) .npy array, row i = frame i."),
+        dataset: Path = typer.Option(..., "--dataset", help="Dataset folder (any supported format)."),
+        preset: Optional[str] = typer.Option(
+            None, "--preset", help="Preset whose gt section gives the defaults (default: the dataset's "
+                                   "meta 'preset', else paper)."),
+        r_th: Optional[float] = typer.Option(None, "--r-th", help="Loop radius in metres."),
+        window: Optional[int] = typer.Option(None, "--window", help="Frames excluded before each anchor."),
+        warmup: Optional[int] = typer.Option(None, "--warmup", help="First frame that may be an anchor."),
+        anchors: Optional[Path] = typer.Option(
+            None, "--anchors", help="Text file of anchor frames to query, one a line (e.g. a test split)."),
+        pr_queries: str = typer.Option("all", "--pr-queries", help="PR queries: all frames or anchors only."),
+        name: Optional[str] = typer.Option(None, "--name", help="Method name in reports (default: file stem)."),
+        format: str = typer.Option("auto", "--format", help="Dataset format (auto-detected by default)."),
+        as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Write Markdown, JSON and PNG reports here."),
+    ) -> None:
+        """Score descriptors of any method with the paper's growing-database protocol."""
+        from orchnet.data import load_sequence
+        from orchnet.evaluation import evaluate_retrieval
+
+        seq = load_sequence(dataset, format=format)
+        gt, cfg, used = _ground_truth(seq, dataset, preset, r_th, window, warmup)
+        desc = _load_descriptors(descriptors, len(seq), dataset)
+        subset = None if anchors is None else _read_anchor_file(anchors, gt)
+        result = evaluate_retrieval(desc, gt, anchors=subset, pr_queries=pr_queries,
+                                    top_n=tuple(cfg.eval.top_n), chunk_elems=cfg.eval.chunk_elems)
+        info = {"dataset": str(dataset), "descriptors": str(descriptors), "preset": used,
+                "gt": {"r_th": gt.r_th, "window": gt.window, "warmup": gt.warmup},
+                "anchors_file": None if anchors is None else str(anchors)}
+        _emit(result, name or descriptors.stem, info, as_json, out)
+
+    @app.command("eval-scancontext")
+    def eval_scancontext(
+        dataset: Path = typer.Option(..., "--dataset", help="Dataset folder (any supported format)."),
+        preset: Optional[str] = typer.Option(
+            None, "--preset", help="Preset for the gt and eval.scancontext defaults (default: dataset meta, else paper)."),
+        r_th: Optional[float] = typer.Option(None, "--r-th", help="Loop radius in metres."),
+        window: Optional[int] = typer.Option(None, "--window", help="Frames excluded before each anchor."),
+        warmup: Optional[int] = typer.Option(None, "--warmup", help="First frame that may be an anchor."),
+        max_radius: Optional[float] = typer.Option(None, "--max-radius", help="Scan Context radius in metres."),
+        candidates: Optional[int] = typer.Option(None, "--candidates", help="Ring-key candidates to match."),
+        anchors: Optional[Path] = typer.Option(None, "--anchors", help="Text file of anchor frames to query."),
+        pr_queries: str = typer.Option("all", "--pr-queries", help="PR queries: all frames or anchors only."),
+        format: str = typer.Option("auto", "--format", help="Dataset format (auto-detected by default)."),
+        as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Write Markdown, JSON and PNG reports here."),
+    ) -> None:
+        """Score the training-free Scan Context baseline with the same protocol."""
+        from orchnet.data import load_sequence
+        from orchnet.evaluation.scancontext import ScanContext, evaluate_scancontext
+
+        seq = load_sequence(dataset, format=format)
+        gt, cfg, used = _ground_truth(seq, dataset, preset, r_th, window, warmup)
+        sc_cfg = cfg.eval.scancontext.model_copy(update={
+            k: v for k, v in {"max_radius": max_radius, "candidates": candidates}.items() if v is not None})
+        sc = ScanContext.from_config(type(cfg.eval.scancontext).model_validate(sc_cfg.model_dump()))
+        subset = None if anchors is None else _read_anchor_file(anchors, gt)
+        result = evaluate_scancontext(seq, gt, sc=sc, anchors=subset, pr_queries=pr_queries,
+                                      progress=not as_json, chunk_elems=cfg.eval.chunk_elems)
+        info = {"dataset": str(dataset), "preset": used,
+                "gt": {"r_th": gt.r_th, "window": gt.window, "warmup": gt.warmup},
+                "anchors_file": None if anchors is None else str(anchors)}
+        _emit(result, "Scan Context", info, as_json, out)

@@ -1,0 +1,257 @@
+"""Result tables in the paper's layout (Markdown, JSON, rich) and recall@N / PR plots (PNG).
+
+`results` everywhere is `{method: {backbone: RetrievalResult}}`, e.g.
+`{"ORCHNet": {"pointnet": r1, "resnet50": r2}, "Scan Context": {"*": r3}}`. The backbone key
+`ANY_BACKBONE` ("*") marks a backbone-independent method (a hand-crafted descriptor such as Scan
+Context): its result is shown under every backbone, with a dagger.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from orchnet.evaluation.retrieval import RetrievalResult
+from orchnet.utils.io import atomic_path, atomic_write_text
+
+ANY_BACKBONE = "*"
+BACKBONE_NAMES = {"pointnet": "PointNet", "resnet50": "ResNet50", ANY_BACKBONE: "descriptor"}
+
+Results = Mapping[str, Mapping[str, RetrievalResult]]
+
+
+def backbone_name(key: str) -> str:
+    """Display name of a backbone key ("pointnet" -> "PointNet")."""
+    return BACKBONE_NAMES.get(key, key)
+
+
+def backbones_of(results: Results) -> list[str]:
+    """Backbone keys in first-seen order; only "*" when no method names a backbone."""
+    seen: list[str] = []
+    for per in results.values():
+        for b in per:
+            if b != ANY_BACKBONE and b not in seen:
+                seen.append(b)
+    return seen or [ANY_BACKBONE]
+
+
+def result_for(results: Results, method: str, backbone: str) -> RetrievalResult | None:
+    """The method's result under a backbone column (backbone-independent results fill every column)."""
+    per = results[method]
+    return per.get(backbone, per.get(ANY_BACKBONE))
+
+
+def _pct(x: float) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{100 * x:.1f}"
+
+
+def _reference(results: Results, backbone: str) -> RetrievalResult | None:
+    for method in results:
+        r = result_for(results, method, backbone)
+        if r is not None:
+            return r
+    return None
+
+
+def _same_queries(a: RetrievalResult, b: RetrievalResult) -> bool:
+    return a.n_queries == b.n_queries and a.n_1pct == b.n_1pct and np.isclose(a.chance[1], b.chance[1]) \
+        and np.isclose(a.chance["1pct"], b.chance["1pct"])
+
+
+def markdown_table(results: Results, title: str | None = None) -> str:
+    """The paper-layout table (rows methods; recall@1 and recall@1% per backbone; a chance row) plus a detail table."""
+    bbs = backbones_of(results)
+    lines: list[str] = []
+    if title:
+        lines += [f"### {title}", ""]
+    head = ["Method"]
+    for b in bbs:
+        head += [f"{backbone_name(b)} R@1", f"{backbone_name(b)} R@1%"]
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "|".join([":---"] + ["---:"] * (len(head) - 1)) + "|")
+    dagger = False
+    for method, per in results.items():
+        generic = ANY_BACKBONE in per and not any(b in per for b in bbs if b != ANY_BACKBONE)
+        dagger |= generic and bbs != [ANY_BACKBONE]
+        row = [method + (" †" if generic and bbs != [ANY_BACKBONE] else "")]
+        for b in bbs:
+            r = result_for(results, method, b)
+            ref = _reference(results, b)
+            if r is None:
+                row += ["–", "–"]
+                continue
+            note1 = note2 = ""
+            if ref is not None and not _same_queries(r, ref):
+                # Different queries than the chance row: show this cell's own chance level.
+                note1 = f" (chance {_pct(r.chance[1])})"
+                note2 = f" (chance {_pct(r.chance['1pct'])})"
+            row += [_pct(r.recall[1]) + note1, _pct(r.recall_1pct) + note2]
+        lines.append("| " + " | ".join(row) + " |")
+    chance = ["*chance*"]
+    for b in bbs:
+        ref = _reference(results, b)
+        chance += ["–", "–"] if ref is None else [f"*{_pct(ref.chance[1])}*", f"*{_pct(ref.chance['1pct'])}*"]
+    lines.append("| " + " | ".join(chance) + " |")
+    lines.append("")
+    notes = []
+    refs = [r for r in (_reference(results, b) for b in bbs) if r is not None]
+    if refs:
+        r0 = refs[0]
+        notes.append(f"Recall in %. R@1% uses N = {r0.n_1pct} ({r0.n_frames} frames, window {r0.window}); "
+                     f"{r0.n_queries} query anchors. *chance* = expected recall of a random ranking.")
+    if dagger:
+        notes.append("† backbone-independent (hand-crafted) descriptor, repeated under each backbone.")
+    lines += notes
+    lines += ["", detail_table(results)]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def detail_table(results: Results) -> str:
+    """Every metric, one row per (method, backbone): recall@1/5/10/25, recall@1% (N), max-F1, chance."""
+    head = ["Method", "Backbone", "R@1", "R@5", "R@10", "R@25", "R@1%", "N(1%)", "max-F1",
+            "chance R@1", "chance R@1%", "queries"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":---", ":---"] + ["---:"] * (len(head) - 2)) + "|"]
+    for method, per in results.items():
+        for b, r in per.items():
+            lines.append("| " + " | ".join([
+                method, backbone_name(b), *(_pct(r.recall.get(n, float("nan"))) for n in (1, 5, 10, 25)),
+                _pct(r.recall_1pct), str(r.n_1pct),
+                "–" if not np.isfinite(r.max_f1) else f"{r.max_f1:.3f}",
+                _pct(r.chance.get(1, float("nan"))), _pct(r.chance["1pct"]), str(r.n_queries),
+            ]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def results_json(results: Results, title: str | None = None, include_pr: bool = False) -> dict[str, Any]:
+    """JSON-able {"title", "results": {method: {backbone: RetrievalResult.to_dict()}}}."""
+    return {
+        "title": title,
+        "results": {m: {b: r.to_dict(include_pr=include_pr) for b, r in per.items()} for m, per in results.items()},
+    }
+
+
+def results_from_json(data: Mapping[str, Any]) -> dict[str, dict[str, RetrievalResult]]:
+    """Inverse of `results_json` (the "results" part)."""
+    return {m: {b: RetrievalResult.from_dict(r) for b, r in per.items()} for m, per in data["results"].items()}
+
+
+def _figure(results: Results, title: str | None):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bbs = backbones_of(results)
+    fig, axes = plt.subplots(1, len(bbs), figsize=(5.5 * len(bbs), 4.2), squeeze=False)
+    if title:
+        fig.suptitle(title)
+    return plt, fig, list(zip(bbs, axes[0]))
+
+
+def _save(plt, fig, path: Path) -> Path:
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_curves(results: Results, path: str | Path, title: str | None = None) -> Path:
+    """recall@N for N = 1 ... 25 per method (one panel per backbone), chance level dashed, to a PNG."""
+    plt, fig, panels = _figure(results, title)
+    for b, ax in panels:
+        ref = None
+        for method in results:
+            r = result_for(results, method, b)
+            if r is None:
+                continue
+            ref = ref or r
+            n = np.arange(1, len(r.curve) + 1)
+            ax.plot(n, 100 * np.asarray(r.curve), marker=".", label=method)
+        if ref is not None:
+            n = np.arange(1, len(ref.chance_curve) + 1)
+            ax.plot(n, 100 * np.asarray(ref.chance_curve), ls="--", color="0.5", label="chance")
+        ax.set_title(backbone_name(b))
+        ax.set_xlabel("N (top candidates)")
+        ax.set_ylabel("recall@N [%]")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(plt, fig, Path(path))
+
+
+def plot_pr(results: Results, path: str | Path, title: str | None = None) -> Path:
+    """Precision-recall of the top-1 distance threshold per method (one panel per backbone), to a PNG."""
+    plt, fig, panels = _figure(results, title)
+    for b, ax in panels:
+        for method in results:
+            r = result_for(results, method, b)
+            if r is None or len(r.pr_recall) == 0:
+                continue
+            ax.plot(r.pr_recall, r.pr_precision, label=f"{method} (max-F1 {r.max_f1:.2f})")
+        ax.set_title(backbone_name(b))
+        ax.set_xlabel("recall")
+        ax.set_ylabel("precision")
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(plt, fig, Path(path))
+
+
+def write_tables(results: Results, out_dir: str | Path, title: str | None = None,
+                 name: str = "results") -> dict[str, Path]:
+    """Write NAME.md, NAME.json, NAME_recall.png and NAME_pr.png into out_dir (each atomically)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"markdown": out / f"{name}.md", "json": out / f"{name}.json",
+             "curves": out / f"{name}_recall.png", "pr": out / f"{name}_pr.png"}
+    atomic_write_text(paths["markdown"], markdown_table(results, title))
+    atomic_write_text(paths["json"], json.dumps(results_json(results, title), indent=2) + "\n")
+    plot_curves(results, paths["curves"], title)
+    plot_pr(results, paths["pr"], title)
+    return paths
+
+
+def rich_result_table(result: RetrievalResult, title: str | None = None):
+    """A rich Table of one result: each recall next to its chance level, then max-F1."""
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("recall [%]", justify="right")
+    table.add_column("chance [%]", justify="right")
+    for n, v in result.recall.items():
+        table.add_row(f"recall@{n}", _pct(v), _pct(result.chance.get(n, float("nan"))))
+    table.add_row(f"recall@1% (N={result.n_1pct})", _pct(result.recall_1pct), _pct(result.chance["1pct"]))
+    table.add_row(f"max-F1 ({result.pr_queries} queries)",
+                  "–" if not np.isfinite(result.max_f1) else f"{result.max_f1:.3f}", "")
+    table.caption = (f"{result.n_queries} anchors, {result.n_frames} frames, window {result.window}")
+    return table
+
+
+def rich_results_table(results: Results, title: str | None = None):
+    """A rich Table in the paper layout (recall@1 and recall@1% per backbone, chance in a last row)."""
+    from rich.table import Table
+
+    bbs = backbones_of(results)
+    table = Table(title=title)
+    table.add_column("method")
+    for b in bbs:
+        table.add_column(f"{backbone_name(b)} R@1", justify="right")
+        table.add_column(f"{backbone_name(b)} R@1%", justify="right")
+    for method in results:
+        row = [method]
+        for b in bbs:
+            r = result_for(results, method, b)
+            row += ["–", "–"] if r is None else [_pct(r.recall[1]), _pct(r.recall_1pct)]
+        table.add_row(*row)
+    row = ["chance"]
+    for b in bbs:
+        ref = _reference(results, b)
+        row += ["–", "–"] if ref is None else [_pct(ref.chance[1]), _pct(ref.chance["1pct"])]
+    table.add_row(*row, style="dim")
+    return table
