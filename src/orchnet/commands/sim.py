@@ -1,7 +1,43 @@
+"""`orchnet simulate`: the two-season synthetic orchard (orchnet.sim)."""
+
 from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
 
 def register(app: typer.Typer) -> None:
-    """Add this area's commands to the app."""
+    """Add the simulator command to the app."""
+
+    @app.command()
+    def simulate(
+        out: Path = typer.Option(..., "--out", help="Output folder; seasons go to OUT/autumn and OUT/summer."),
+        preset: str = typer.Option("quick", help="Size preset: tiny (tests), quick (demo) or paper."),
+        season: str = typer.Option("both", help="autumn, summer or both."),
+        seed: int = typer.Option(0, help="Random seed: same seed, same bytes."),
+        config: Path = typer.Option(None, "--config", help="YAML file overriding the preset (sections gt, sim, ...)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing season folders."),
+        plot: bool = typer.Option(False, "--plot", help="Also write OUT/plots/orchard_top.png and seasons_bev.png."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    ) -> None:
+        """Simulate the orchard scanned by a VLP-32C and write native datasets (+ the resolved config)."""
+        from orchnet.config import load_config, save_config
+        from orchnet.sim import simulate as run
+
+        cfg = load_config(preset, file=config)
+        paths = run(out, preset=preset, season=season, seed=seed, overwrite=overwrite,
+                    config=cfg.sim if config is not None else None, progress=not quiet)
+        cfg_path = save_config(cfg, out)
+        for season_name, path in paths.items():
+            typer.echo(f"wrote {path} ({season_name})")
+        typer.echo(f"wrote {cfg_path}")
+        if plot:
+            from orchnet.sim.orchard import build_layout
+            from orchnet.sim.plots import simulate_plots
+            from orchnet.sim.trajectory import make_trajectory
+
+            layout = build_layout(cfg.sim, seed)
+            trajs = {s: make_trajectory(layout, s, seed) for s in paths}
+            for p in simulate_plots(layout, trajs, seed, out / "plots"):
+                typer.echo(f"wrote {p}")

@@ -1,0 +1,189 @@
+"""`simulate`: both seasons of the orchard scanned by the simulated VLP-32C, written as native datasets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchnet.data.records import POINT_RECORD
+from orchnet.errors import ConfigError, DataError
+from orchnet.settings.sim import SimConfig
+from orchnet.sim import lidar as L
+from orchnet.sim.orchard import SEASONS, Layout, Scene, build_layout, compile_scene
+from orchnet.sim.raycast import cast_rays
+from orchnet.sim.trajectory import Trajectory, make_trajectory
+
+GENERATOR = "orchnet-sim"
+#: Bump when a change alters the bytes simulate() writes for a given config and seed.
+GENERATOR_VERSION = 1
+
+
+def season_seed(seed: int, season: str) -> int:
+    """The ray-hash seed of one season (independent noise per season, same trees)."""
+    return (int(seed) * 2654435761 + SEASONS.index(season) * 97 + 12345) % (1 << 62)
+
+
+class ScanCaster:
+    """Casts VLP-32C sweeps against one season's scene, several scans per compiled call."""
+
+    def __init__(self, scene: Scene, cfg: SimConfig, seed: int) -> None:
+        self.scene = scene
+        self.cfg = cfg
+        self.seed = season_seed(seed, scene.season)
+        self.rays = L.ray_table(cfg.n_azimuth, cfg.scan_rate_hz)
+
+    def cast_batch(self, poses: np.ndarray, scan_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sweeps from (S, 4, 4) sensor-to-world poses -> range (S, n) (-1: none), material (S, n), intensity (S, n)."""
+        sc, cfg = self.scene, self.cfg
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        n_s, n = len(poses), len(self.rays)
+        out_range = np.empty((n_s, n), dtype=np.float32)
+        out_mat = np.empty((n_s, n), dtype=np.int8)
+        out_int = np.empty((n_s, n), dtype=np.float32)
+        cast_rays(
+            np.ascontiguousarray(poses[:, :3, 3]), np.ascontiguousarray(poses[:, :3, :3]),
+            self.rays.dirs, int(self.seed), np.asarray(scan_ids, dtype=np.int64).reshape(n_s),
+            sc.obj_box, sc.obj_start, sc.obj_end, sc.prim_kind, sc.prim_par, sc.prim_mat,
+            sc.grid_x0, sc.grid_y0, sc.cell, sc.nx, sc.ny, sc.cell_ptr, sc.cell_obj, sc.z_top,
+            sc.terrain, sc.slope_max, sc.ground_par, L.REFLECTIVITY,
+            cfg.min_range_m, cfg.max_range_m, cfg.range_noise_m, cfg.dropout,
+            out_range, out_mat, out_int,
+        )
+        return out_range, out_mat, out_int
+
+    def records(self, rng_row: np.ndarray, int_row: np.ndarray) -> np.ndarray:
+        """POINT_RECORD points (sensor frame, firing order) of one scan's range and intensity rows."""
+        hit = rng_row > 0
+        r = rng_row[hit]
+        rec = np.empty(len(r), dtype=POINT_RECORD)
+        d = self.rays.dirs[hit]
+        rec["x"] = d[:, 0] * r
+        rec["y"] = d[:, 1] * r
+        rec["z"] = d[:, 2] * r
+        rec["intensity"] = int_row[hit]
+        rec["ring"] = self.rays.ring[hit]
+        rec["time"] = self.rays.time[hit]
+        return rec
+
+    def cast(self, pose: np.ndarray, scan_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """One sweep from a (4, 4) sensor-to-world pose -> (POINT_RECORD array, material ids of the points)."""
+        r, m, it = self.cast_batch(pose[None], np.array([scan_id]))
+        return self.records(r[0], it[0]), m[0][r[0] > 0]
+
+    def batch_size(self) -> int:
+        """Scans per compiled call: about 250k rays, so thread start-up is amortised."""
+        return max(1, min(64, 250_000 // len(self.rays)))
+
+
+def resolve_config(preset: str, config: SimConfig | None) -> SimConfig:
+    """The sim section of a preset, or the given config."""
+    if config is not None:
+        if not isinstance(config, SimConfig):
+            raise ConfigError(f"simulate: config must be a SimConfig, got {type(config).__name__}")
+        return config
+    from orchnet.config import load_config
+
+    return load_config(preset).sim
+
+
+def _seasons(season: str) -> tuple[str, ...]:
+    if season == "both":
+        return SEASONS
+    if season not in SEASONS:
+        raise ConfigError(f"unknown season '{season}': expected autumn, summer or both")
+    return (season,)
+
+
+def _written_poses(traj: Trajectory, cfg: SimConfig, seed: int, season: str) -> np.ndarray:
+    """Poses as written: the true ones, or with RTK-like Gaussian position noise (vertical 2x)."""
+    poses = traj.poses.copy()
+    if cfg.rtk_noise_m > 0:
+        rng = np.random.default_rng([int(seed), 0x47B5, SEASONS.index(season)])
+        noise = rng.normal(0.0, cfg.rtk_noise_m, (len(poses), 3)) * np.array([1.0, 1.0, 2.0])
+        poses[:, :3, 3] += noise
+    return poses
+
+
+def simulate(
+    out_dir: str | Path,
+    preset: str = "tiny",
+    season: str = "both",
+    seed: int = 0,
+    overwrite: bool = False,
+    config: SimConfig | None = None,
+    progress: bool = True,
+) -> dict[str, Path]:
+    """Simulate the orchard run(s) and write `out_dir/<season>` native datasets; returns {season: folder}."""
+    from orchnet.data.native import NativeWriter, write_poses
+
+    cfg = resolve_config(preset, config)
+    seasons = _seasons(season)
+    out_dir = Path(out_dir)
+    for s in seasons:
+        target = out_dir / s
+        if target.exists() and not overwrite and (not target.is_dir() or any(target.iterdir())):
+            raise DataError(f"{target}: output folder exists and is not empty (pass --overwrite to replace it)")
+    layout = build_layout(cfg, seed)
+    trajs = {s: make_trajectory(layout, s, seed) for s in seasons}
+    out: dict[str, Path] = {}
+    bar = None
+    if progress:
+        from orchnet.utils.progress import make_progress
+
+        bar = make_progress()
+        bar.start()
+    try:
+        tasks = {s: bar.add_task(f"simulating {s}", total=len(trajs[s]), info="") for s in seasons} if bar else {}
+        for s in seasons:
+            traj = trajs[s]
+            scene = compile_scene(layout, s)
+            caster = ScanCaster(scene, cfg, seed)
+            target = out_dir / s
+            n_points = 0
+            with NativeWriter(target, overwrite=overwrite) as writer:
+                bs = caster.batch_size()
+                for i0 in range(0, len(traj), bs):
+                    ids = np.arange(i0, min(i0 + bs, len(traj)))
+                    rng_b, _, int_b = caster.cast_batch(traj.poses[ids], ids)
+                    for k, i in enumerate(ids):
+                        rec = caster.records(rng_b[k], int_b[k])
+                        rec.tofile(writer.scan_path(int(i)))
+                        n_points += len(rec)
+                    if bar is not None:
+                        bar.update(tasks[s], advance=len(ids), info=f"{len(rec)} pts")
+                poses = _written_poses(traj, cfg, seed, s)
+                if cfg.rtk_noise_m > 0:
+                    write_poses(writer.tmp / "poses_true.txt", traj.poses)
+                writer.finish(poses, traj.timestamps, traj.rows, _meta(cfg, preset, config, seed, s, layout, traj,
+                                                                       n_points))
+            out[s] = target
+    finally:
+        if bar is not None:
+            bar.stop()
+    return out
+
+
+def _meta(cfg: SimConfig, preset: str, config: SimConfig | None, seed: int, season: str, layout: Layout,
+          traj: Trajectory, n_points: int) -> dict[str, Any]:
+    from orchnet import __version__
+
+    return {
+        "sensor": "VLP-32C",
+        "season": season,
+        "source": GENERATOR,
+        "seed": int(seed),
+        "generator": GENERATOR,
+        "generator_version": GENERATOR_VERSION,
+        "orchnet_version": __version__,
+        "preset": preset if config is None else f"{preset} (overridden by config)",
+        "scan_rate_hz": cfg.scan_rate_hz,
+        "n_firings": int(cfg.n_azimuth * 32),
+        "lanes": layout.n_lanes,
+        "trees": int(len(layout.trees)),
+        "passes": [[int(k), int(d)] for k, d in traj.plan],
+        "points_total": int(n_points),
+        "row_labels": "lane k = 0..rows inside the block; west headland rows+1+k; east headland 2(rows+1)+k",
+        "sim": cfg.model_dump(mode="json"),
+    }

@@ -1,0 +1,143 @@
+"""The robot's run through the orchard: lane passes joined by headland turns, sampled at the scan rate.
+
+Passes alternate direction (each pass ends on the other headland). Lap m visits the lanes in the
+order m, m+1, ..., rows, 0, ..., m-1, so later laps revisit every lane, some in the same and some
+in the opposite direction. Row labels: lane k inside the block; on the west headland
+`n_lanes + k`, on the east headland `2 n_lanes + k`, with k the nearest lane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from orchnet.sim.orchard import Layout
+
+#: Frames are cut at most this many lanes-worth of passes into a season (a safety bound).
+MAX_PASSES = 10_000
+
+
+@dataclass
+class Trajectory:
+    """Ground-truth sensor poses of one season's run."""
+
+    poses: np.ndarray  # (N, 4, 4) sensor-to-world
+    timestamps: np.ndarray  # (N,) seconds
+    rows: np.ndarray  # (N,) int64 row label
+    lanes: np.ndarray  # (N,) pass lane, -1 on the headlands
+    plan: list[tuple[int, int]]  # (lane, direction +1 east / -1 west) per pass
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def pass_plan(n_lanes: int, laps: float) -> list[tuple[int, int]]:
+    """Lane and direction of each pass: round(laps * n_lanes) passes, lap m rotated by m."""
+    n_pass = max(1, min(MAX_PASSES, int(round(laps * n_lanes))))
+    plan = []
+    for i in range(n_pass):
+        lap, k = divmod(i, n_lanes)
+        plan.append(((lap + k) % n_lanes, 1 if i % 2 == 0 else -1))
+    return plan
+
+
+def _chaikin(pts: np.ndarray, iterations: int = 4) -> np.ndarray:
+    """Corner cutting: rounds the headland turns into a smooth drivable path, keeps the end points."""
+    for _ in range(iterations):
+        q = 0.75 * pts[:-1] + 0.25 * pts[1:]
+        r = 0.25 * pts[:-1] + 0.75 * pts[1:]
+        mid = np.empty((2 * len(q), 2))
+        mid[0::2] = q
+        mid[1::2] = r
+        pts = np.vstack([pts[:1], mid, pts[-1:]])
+    return pts
+
+
+def _rot(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations Rz(yaw) Ry(pitch) Rx(roll)."""
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    r = np.empty((len(yaw), 3, 3))
+    r[:, 0, 0] = cy * cp
+    r[:, 0, 1] = cy * sp * sr - sy * cr
+    r[:, 0, 2] = cy * sp * cr + sy * sr
+    r[:, 1, 0] = sy * cp
+    r[:, 1, 1] = sy * sp * sr + cy * cr
+    r[:, 1, 2] = sy * sp * cr - cy * sr
+    r[:, 2, 0] = -sp
+    r[:, 2, 1] = cp * sr
+    r[:, 2, 2] = cp * cr
+    return r
+
+
+def row_labels(layout: Layout, xy: np.ndarray) -> np.ndarray:
+    """Row label of each (x, y): the lane inside the block, else the headland segment."""
+    cfg = layout.cfg
+    x, y = xy[:, 0], xy[:, 1]
+    k = np.floor((y - layout.bend_y(x)) / cfg.row_spacing_m).astype(np.int64) + 1
+    k = np.clip(k, 0, cfg.rows)
+    n = layout.n_lanes
+    return np.where(x < 0.0, n + k, np.where(x > cfg.row_length_m, 2 * n + k, k)).astype(np.int64)
+
+
+def make_trajectory(layout: Layout, season: str, seed: int) -> Trajectory:
+    """Poses, timestamps and row labels of one season's run (deterministic in seed and season)."""
+    cfg = layout.cfg
+    season_id = 1 if season == "summer" else 0
+    rng = np.random.default_rng([int(seed), 0x7A3C, season_id])
+    laps = cfg.summer_laps if season == "summer" else cfg.autumn_laps
+    plan = pass_plan(layout.n_lanes, laps)
+    length, hw = cfg.row_length_m, cfg.headland_m
+    x_turn = {1: length + 0.5 * hw, -1: -0.5 * hw}  # headland driving line past the row ends
+    coarse: list[np.ndarray] = []
+    n_lane_pts = max(3, int(np.ceil(length / 2.0)) + 1)
+    for i, (lane, d) in enumerate(plan):
+        xs = np.linspace(-0.5, length + 0.5, n_lane_pts)[:: d]
+        # the driver wanders a few centimetres about the lane centre
+        amp = rng.uniform(0.03, 0.12, 2)
+        ph = rng.uniform(0, 2 * np.pi, 2)
+        wander = amp[0] * np.sin(2 * np.pi * xs / 17.0 + ph[0]) + amp[1] * np.sin(2 * np.pi * xs / 7.0 + ph[1])
+        ys = layout.lane_y(lane, xs) + wander
+        if i == 0:
+            x0 = x_turn[-d]
+            coarse.append(np.array([[x0, float(layout.lane_y(lane, x0))]]))
+        coarse.append(np.stack([xs, ys], axis=1))
+        xt = x_turn[d]
+        coarse.append(np.array([[xt, float(layout.lane_y(lane, xt))]]))
+        if i + 1 < len(plan):
+            nxt = plan[i + 1][0]
+            coarse.append(np.array([[xt, float(layout.lane_y(nxt, xt))]]))
+    pts = _chaikin(np.vstack(coarse))
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.r_[True, seg > 1e-9]
+    pts = pts[keep]
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+    ds = cfg.speed_mps / cfg.scan_rate_hz
+    s = np.arange(0.0, arc[-1], ds)
+    if cfg.max_frames is not None:
+        s = s[: cfg.max_frames]
+    x = np.interp(s, arc, pts[:, 0])
+    y = np.interp(s, arc, pts[:, 1])
+    # heading from the path tangent (a skid-steer robot follows it), plus a little steering noise
+    ahead = np.minimum(s + 0.3, arc[-1])
+    behind = np.maximum(s - 0.3, 0.0)
+    tx = np.interp(ahead, arc, pts[:, 0]) - np.interp(behind, arc, pts[:, 0])
+    ty = np.interp(ahead, arc, pts[:, 1]) - np.interp(behind, arc, pts[:, 1])
+    yaw = np.arctan2(ty, tx) + rng.normal(0, np.deg2rad(0.3), len(s))
+    # the chassis rests on the ground: pitch and roll follow the local slope, plus vibration
+    gx, gy = layout.gradient(x, y)
+    slope_fwd = gx * np.cos(yaw) + gy * np.sin(yaw)
+    slope_left = -gx * np.sin(yaw) + gy * np.cos(yaw)
+    pitch = -np.arctan(slope_fwd) + rng.normal(0, np.deg2rad(0.3), len(s))
+    roll = np.arctan(slope_left) + rng.normal(0, np.deg2rad(0.3), len(s))
+    rot = _rot(yaw, pitch, roll)
+    ground = np.stack([x, y, layout.height(x, y)], axis=1)
+    poses = np.tile(np.eye(4), (len(s), 1, 1))
+    poses[:, :3, :3] = rot
+    poses[:, :3, 3] = ground + rot[:, :, 2] * cfg.mount_height_m
+    rows = row_labels(layout, ground[:, :2])
+    lanes = np.where(rows < layout.n_lanes, rows, -1)
+    timestamps = np.arange(len(s), dtype=np.float64) / cfg.scan_rate_hz
+    return Trajectory(poses, timestamps, rows, lanes, plan)
