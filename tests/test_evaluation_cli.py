@@ -66,9 +66,12 @@ def test_eval_descriptors_defaults_from_dataset_preset_and_table(loop_dataset):
     data, desc_path, positions = loop_dataset
     code, out, err = run_cli(["eval-descriptors", "--descriptors", str(desc_path), "--dataset", str(data)])
     assert code == 0, err
-    # meta.yaml says preset tiny: window 20, r_th 10 (presets/gt.yaml).
-    assert "window=20" in out and "preset tiny" in out
-    ref = evaluate_retrieval(np.load(desc_path), loop_ground_truth(positions, r_th=10.0, window=20))
+    # meta.yaml says preset tiny: the gt section of the tiny preset gives r_th and window.
+    from orchnet.config import load_config
+
+    gt_cfg = load_config("tiny").gt
+    assert f"window={gt_cfg.window}" in out and "preset tiny" in out
+    ref = evaluate_retrieval(np.load(desc_path), loop_ground_truth(positions, r_th=gt_cfg.r_th, window=gt_cfg.window))
     assert "recall@1 " in out and f"{100 * ref.recall[1]:.1f}" in out
     assert f"{100 * ref.chance[1]:.1f}" in out  # the chance level sits next to the recall
 

@@ -115,12 +115,18 @@ class ScanContext:
                        ) -> tuple[np.ndarray, np.ndarray]:
         """Distances (Q, C) and shifts (Q, C) from unit columns: qn (Q, R, S), cn (Q, C, R, S)."""
         s = self.sectors
-        # roll[n, i] = (i + n) mod S: query column i faces candidate column i + n at shift n.
-        roll = (np.arange(s)[None, :] + np.arange(s)[:, None]) % s
         cosine = np.swapaxes(qn, -1, -2)[:, None] @ cn  # (Q, C, S_query, S_cand)
-        sim = np.take_along_axis(cosine, np.broadcast_to(roll.T, cosine.shape), axis=-1).sum(axis=-2)
-        # both-valid counts per shift: sum_i qv[i] * cv[(i + n) mod S]
-        count = np.einsum("qi,qcni->qcn", qv.astype(np.float32), cv.astype(np.float32)[..., roll])
+        # sim[n] = sum_i cosine[i, (i + n) mod S]: a zero-copy strided view of [cosine, cosine]
+        # whose element [i, n] is cosine2[i, i + n].
+        cos2 = np.ascontiguousarray(np.concatenate([cosine, cosine], axis=-1))
+        st = cos2.strides
+        diag = np.lib.stride_tricks.as_strided(cos2, shape=cosine.shape, strides=(*st[:-2], st[-2] + st[-1], st[-1]),
+                                               writeable=False)
+        sim = diag.sum(axis=-2)
+        # Both-non-empty column counts per shift: sum_i qv[i] * cv[(i + n) mod S].
+        cv2 = np.concatenate([cv, cv], axis=-1).astype(np.float32)
+        win = np.lib.stride_tricks.sliding_window_view(cv2, s, axis=-1)[..., :s, :]  # [n, i] = cv[(i + n) mod S]
+        count = (win @ qv.astype(np.float32)[:, None, :, None])[..., 0]
         dist = np.where(count > 0, 1.0 - sim / np.maximum(count, 1.0), 1.0)
         shift = np.argmin(dist, axis=-1)
         return np.take_along_axis(dist, shift[..., None], axis=-1)[..., 0].astype(np.float64), shift
