@@ -1,0 +1,65 @@
+"""ONNX export of a place-recognition network (batch size dynamic; PointNet also its point count)."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import torch
+
+from orchnet.utils.io import atomic_path
+
+OPSET = 17
+
+
+def export_onnx(model: torch.nn.Module, example_input: torch.Tensor, out_path: str | Path) -> Path:
+    """Write `model` (exported in eval mode) to out_path atomically; input "input", output "descriptor" (B, K).
+
+    Uses torch's TorchScript-based exporter (no onnxscript dependency). Batch-norm is exported as is;
+    onnxruntime folds it into the preceding layer when it loads the graph.
+    """
+    out_path = Path(out_path)
+    was_training = model.training
+    model.eval()
+    dynamic = {0: "batch"}
+    if example_input.dim() == 3:  # (B, N, 3) points: any point count
+        dynamic = {0: "batch", 1: "points"}
+    try:
+        with atomic_path(out_path) as tmp, torch.no_grad(), warnings.catch_warnings():
+            # the legacy exporter announces its deprecation on every call; nothing to act on here
+            warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.simplefilter("ignore", FutureWarning)
+            torch.onnx.export(
+                model,
+                (example_input,),
+                str(tmp),
+                input_names=["input"],
+                output_names=["descriptor"],
+                dynamic_axes={"input": dynamic, "descriptor": {0: "batch"}},
+                opset_version=OPSET,
+                dynamo=False,
+            )
+    finally:
+        model.train(was_training)
+    return out_path
+
+
+def example_input(model: torch.nn.Module, batch: int = 1) -> torch.Tensor:
+    """A random input batch of the shape `model` (a PlaceRecognitionNet with .config) expects."""
+    from orchnet.models.preprocess import input_shape
+
+    cfg = model.config
+    g = torch.Generator().manual_seed(0)
+    return torch.rand((batch, *input_shape(cfg)), generator=g)
+
+
+def onnx_parity(model: torch.nn.Module, onnx_path: str | Path, x: torch.Tensor) -> float:
+    """Max |torch - onnxruntime| over the descriptors of x."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    model.eval()
+    with torch.no_grad():
+        ref = model(x).numpy()
+    out = sess.run(["descriptor"], {"input": x.numpy()})[0]
+    return float(abs(out - ref).max())

@@ -1,0 +1,80 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from orchnet.models import build_model
+from orchnet.models.fuse import FusedNet, FusedResNet50, fuse_for_inference, onednn_fusion_available
+
+AGGS = ["mac", "spoc", "gem", "netvlad", "orchnet"]
+
+
+def _randomise_bn(model: torch.nn.Module, seed: int = 0) -> None:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+                m.running_mean.copy_(torch.rand(m.num_features, generator=g) - 0.5)
+                m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+                m.weight.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+                m.bias.copy_(torch.rand(m.num_features, generator=g) - 0.5)
+
+
+@pytest.mark.parametrize("agg", AGGS)
+@pytest.mark.parametrize("tnet", [False, True])
+def test_fused_pointnet_equals_unfused(agg, tnet):
+    torch.manual_seed(0)
+    m = build_model("pointnet", agg, num_points=5000, out_dim=16, pointnet_mlp=[16, 32], local_dim=24,
+                    netvlad_clusters=4, tnet=tnet, normalize=False).eval()
+    _randomise_bn(m)
+    if agg == "orchnet":
+        with torch.no_grad():
+            m.aggregator.gem.p.fill_(2.7)  # a non-integer p as after training
+    x = torch.randn(3, 5000, 3)  # 5000 points: more than one 4096-point chunk in the streaming head
+    f = m.fuse()
+    assert isinstance(f, FusedNet)
+    with torch.no_grad():
+        ref = m(x)
+        out = f(x)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    assert ref.abs().max() > 1e-2  # the comparison is not between two near-zero tensors
+    # the original model is untouched and still trainable
+    assert m.backbone.layers[0].bn.running_mean.abs().sum() > 0 and any(p.requires_grad for p in m.parameters())
+
+
+def test_fused_model_is_inference_only():
+    m = build_model("pointnet", "mac", num_points=32, out_dim=4, pointnet_mlp=[8], local_dim=8)
+    f = fuse_for_inference(m)
+    assert not f.training and not any(p.requires_grad for p in f.parameters())
+    with pytest.raises(RuntimeError, match="inference-only"):
+        f.train()
+
+
+def test_fused_resnet_equals_unfused():
+    torch.manual_seed(0)
+    m = build_model("resnet50", "orchnet", out_dim=16, resnet_width=8, bev_size=64, netvlad_clusters=4, normalize=False).eval()
+    _randomise_bn(m)
+    x = torch.rand(2, 3, 64, 64)
+    f = m.fuse()
+    with torch.no_grad():
+        ref = m(x)
+        torch.testing.assert_close(f(x), ref, rtol=1e-5, atol=1e-5)
+        # the eager fallback (no oneDNN fused kernels) gives the same features too
+        # features reach ~1e3 after 16 residual blocks: compare relative to their scale
+        feats = m.backbone(x)
+        for onednn in (False, True):
+            fused = FusedResNet50(m.backbone, onednn=onednn)(x)
+            assert (fused - feats).abs().max() <= 1e-5 * feats.abs().max()
+
+
+def test_onednn_probe_is_boolean():
+    assert isinstance(onednn_fusion_available(), bool)
+
+
+def test_fused_normalized_descriptors_unit_norm():
+    torch.manual_seed(0)
+    m = build_model("pointnet", "orchnet", num_points=100, out_dim=8, pointnet_mlp=[8], local_dim=8).eval()
+    with torch.no_grad():
+        out = m.fuse()(torch.randn(2, 100, 3))
+    np.testing.assert_allclose(out.norm(dim=1).numpy(), 1.0, rtol=1e-6)
