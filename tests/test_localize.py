@@ -16,6 +16,7 @@ from orchnet.localize.amcl import (
     low_variance_indices,
     sample_motion_odometry,
     scan_log_likelihood,
+    scan_log_likelihood_numpy,
     weighted_mode_estimate,
 )
 from orchnet.localize.gridmap import FREE, OCCUPIED, UNKNOWN, GridMap, build_map, load_map, save_map
@@ -223,6 +224,7 @@ def test_scan_log_likelihood_by_hand():
     points = np.array([[0.5, 0.0], [0.0, 0.5], [5.0, 0.0]])  # sensor frame
     particles = np.array([[1.05, 1.05, 0.0], [1.05, 1.05, np.pi / 2]])
     ll = scan_log_likelihood(particles, points, llf, grid, out)
+    np.testing.assert_allclose(scan_log_likelihood_numpy(particles, points, llf, grid, out), ll, rtol=1e-6)
 
     def logp(x, y):
         i, j = int(np.floor(y / 0.1)), int(np.floor(x / 0.1))
@@ -239,6 +241,16 @@ def test_scan_log_likelihood_by_hand():
     assert ll[0] > ll[1]  # the first pose puts a point right on the obstacle
     scaled = scan_log_likelihood(particles, points, llf, grid, out, beams=30)
     np.testing.assert_allclose(scaled, ll * 10.0, rtol=1e-6)
+
+
+def test_compiled_and_numpy_sensor_models_agree(world, rng):
+    grid = world["grid"]
+    amcl = Amcl(grid, world["cfg"], rng)
+    particles = amcl.uniform_particles(300)
+    points = rng.uniform(-20, 20, (150, 2))  # some land off the grid
+    a = scan_log_likelihood(particles, points, amcl.llf, grid, amcl.outside, beams=30)
+    b = scan_log_likelihood_numpy(particles, points, amcl.llf, grid, amcl.outside, beams=30)
+    np.testing.assert_allclose(a, b, rtol=1e-5)
 
 
 def test_sensor_model_prefers_true_pose(world):

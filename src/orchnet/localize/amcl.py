@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from orchnet.localize.gridmap import GridMap
@@ -52,8 +53,46 @@ def sample_motion_odometry(particles: np.ndarray, odom_prev: np.ndarray, odom_no
     return out
 
 
+@numba.njit(cache=True)
+def _scan_ll_kernel(particles, points, llf, ox, oy, inv_res, outside):  # pragma: no cover - compiled
+    n, m = particles.shape[0], points.shape[0]
+    h, w = llf.shape
+    out = np.empty(n)
+    for p in range(n):
+        x, y, t = particles[p, 0], particles[p, 1], particles[p, 2]
+        c, s = np.cos(t), np.sin(t)
+        total = 0.0
+        for k in range(m):
+            px, py = points[k, 0], points[k, 1]
+            j = int(np.floor((x + c * px - s * py - ox) * inv_res))
+            i = int(np.floor((y + s * px + c * py - oy) * inv_res))
+            if 0 <= i < h and 0 <= j < w:
+                total += llf[i, j]
+            else:
+                total += outside
+        out[p] = total
+    return out
+
+
 def scan_log_likelihood(particles: np.ndarray, points: np.ndarray, llf: np.ndarray, grid: GridMap,
                         outside: float, beams: int | None = None) -> np.ndarray:
+    """(P,) summed log-likelihood of 2-D sensor-frame points (m, 2) from each particle pose (P, 3).
+
+    Same as `scan_log_likelihood_numpy` (the readable reference), fused into one compiled loop
+    over particles and points so no (P, m) temporaries are built.
+    """
+    m = len(points)
+    if m == 0:
+        return np.zeros(len(particles))
+    ll = _scan_ll_kernel(np.ascontiguousarray(particles, dtype=np.float64), np.ascontiguousarray(points, dtype=np.float64),
+                         llf, float(grid.origin[0]), float(grid.origin[1]), 1.0 / grid.resolution, float(outside))
+    if beams is not None:
+        ll *= beams / m
+    return ll
+
+
+def scan_log_likelihood_numpy(particles: np.ndarray, points: np.ndarray, llf: np.ndarray, grid: GridMap,
+                              outside: float, beams: int | None = None) -> np.ndarray:
     """(P,) summed log-likelihood of 2-D sensor-frame points (m, 2) from each particle pose (P, 3).
 
     Each point is placed in the map by the particle pose and scored by the precomputed field
