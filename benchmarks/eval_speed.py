@@ -69,20 +69,27 @@ def per_query_python(desc_dict, gt, anchors):
     return np.array(ranks)
 
 
-def best_of(fn, repeat: int = 3):
-    best, out = np.inf, None
+def best_of(fn, repeat: int = 3, cpu: list | None = None):
+    """Best wall time of `repeat` runs (and, into `cpu`, the CPU time of that run: load-independent)."""
+    best, out, best_cpu = np.inf, None, np.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        wall, used = time.perf_counter() - t0, time.process_time() - c0
+        if wall < best:
+            best, best_cpu = wall, used
+    if cpu is not None:
+        cpu.append(best_cpu)
     return best, out
 
 
 def main() -> None:
     gt, anchors, desc = problem()
     print(f"problem: {N_FRAMES} frames, {len(anchors)} anchors (of {len(gt.anchors)}), {DIM}-d, window {WINDOW}")
-    t_fast, res = best_of(lambda: evaluate_retrieval(desc, gt, anchors=anchors))
-    print(f"evaluate_retrieval (recall, chance, curve, PR over all {res.n_pr_queries} frames): {t_fast * 1e3:.0f} ms")
+    cpu: list = []
+    t_fast, res = best_of(lambda: evaluate_retrieval(desc, gt, anchors=anchors), 5, cpu)
+    print(f"evaluate_retrieval (recall, chance, curve, PR over all {res.n_pr_queries} frames): "
+          f"{t_fast * 1e3:.0f} ms wall, {cpu[0] * 1e3:.0f} ms CPU (all threads)")
     print(f"  recall@1 {100 * res.recall[1]:.1f} %  (chance {100 * res.chance[1]:.2f} %), "
           f"recall@1% (N={res.n_1pct}) {100 * res.recall_1pct:.1f} %  (chance {100 * res.chance['1pct']:.1f} %)")
     t0 = time.perf_counter()

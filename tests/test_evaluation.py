@@ -134,10 +134,11 @@ def test_chance_against_enumeration_and_exact_binomials():
         got = chance_hit_probability(np.array([m]), np.array([p]), n)[0]
         assert got == pytest.approx(float(brute_chance(m, p, n)), abs=1e-12)
     # Large databases: log-space against exact integer binomials.
-    for m, p, n in [(3074, 3, 31), (20000, 40, 200), (100000, 1, 1000), (10**6, 5, 10**4), (3000, 2000, 31)]:
+    for m, p, n in [(3074, 3, 31), (20000, 40, 200), (100000, 1, 1000), (10**6, 5, 10**4), (3000, 2000, 31), (25 * 10**6, 5000, 5000)]:
         exact = 1 - Fraction(math.comb(m - p, n), math.comb(m, n))
         got = chance_hit_probability(np.array([m]), np.array([p]), n)[0]
-        assert got == pytest.approx(float(exact), rel=1e-12)
+        # more than 4096 factors switch to log-gamma: accurate to ~1e-8 there
+        assert got == pytest.approx(float(exact), rel=1e-12 if min(p, n) <= 4096 else 1e-6)
     assert chance_recall(np.array([4, 10]), np.array([1, 5]), 1) == pytest.approx((1 / 4 + 5 / 10) / 2)
 
 
