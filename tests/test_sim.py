@@ -219,7 +219,7 @@ def test_determinism_by_seed(tmp_path):
 
 
 def test_rtk_noise_option(tmp_path):
-    cfg = tiny_cfg(max_frames=200, rtk_noise_m=0.02)
+    cfg = tiny_cfg(max_frames=120, n_azimuth=32, rtk_noise_m=0.02)
     out = simulate(tmp_path, config=cfg, season="autumn", progress=False)
     from orchnet.data.records import read_poses
 

@@ -26,6 +26,12 @@ STRIP_HALF_WIDTH_M = 0.55
 GROUND_COVER = {"summer": (0.18, 0.0, 0.0), "autumn": (0.06, 0.75, 0.25)}
 #: The robot is not in the scene (its body would otherwise occlude the lowest rays).
 GRID_CELL_M = 1.0
+#: Objects with more primitives are split into height bands of at most this many.
+MAX_PRIMS_PER_BOX = 8
+#: Resolution of the sampled ground height map (bilinear between samples), metres.
+HEIGHT_MAP_RES_M = 0.5
+#: The height map reaches this far beyond the object grid; farther ground uses the closed form.
+HEIGHT_MAP_MARGIN_M = 40.0
 
 
 @dataclass
@@ -338,6 +344,8 @@ class Scene:
     cell_obj: np.ndarray
     z_top: float
     terrain: np.ndarray
+    hmap: np.ndarray
+    hmeta: np.ndarray
     slope_max: float
     ground_par: np.ndarray
 
@@ -361,22 +369,35 @@ def compile_scene(layout: Layout, season: str) -> Scene:
         raise ConfigError(f"unknown season '{season}': expected one of {', '.join(SEASONS)}")
     kinds, pars, mats, boxes, starts, ends = [], [], [], [], [], []
     for obj in layout.objects:
-        starts.append(len(kinds))
-        lo_o = np.full(3, np.inf)
-        hi_o = np.full(3, -np.inf)
+        prims = []
         for kind, par, mat, mu_autumn in obj.prims:
             p = np.zeros(N_PARAMS)
             p[:] = par
             if kind in (PRIM_ELLIPSOID, PRIM_VBOX) and season == "autumn":
                 p[7] = mu_autumn
             lo, hi = _prim_bounds(kind, p)
-            lo_o = np.minimum(lo_o, lo)
-            hi_o = np.maximum(hi_o, hi)
-            kinds.append(kind)
-            pars.append(p)
-            mats.append(mat)
-        ends.append(len(kinds))
-        boxes.append(np.r_[(lo_o + hi_o) / 2, (hi_o - lo_o) / 2])
+            prims.append((kind, p, mat, lo, hi))
+        # a big object (a tree) becomes a few height bands, each with its own box: a ray passing a
+        # tree at one height then tests only the primitives near that height
+        if len(prims) > MAX_PRIMS_PER_BOX:
+            prims.sort(key=lambda q: q[3][2] + q[4][2])
+            n_chunks = int(np.ceil(len(prims) / MAX_PRIMS_PER_BOX))
+            chunks = np.array_split(np.arange(len(prims)), n_chunks)
+        else:
+            chunks = [np.arange(len(prims))]
+        for chunk in chunks:
+            starts.append(len(kinds))
+            lo_o = np.full(3, np.inf)
+            hi_o = np.full(3, -np.inf)
+            for q in chunk:
+                kind, p, mat, lo, hi = prims[q]
+                lo_o = np.minimum(lo_o, lo)
+                hi_o = np.maximum(hi_o, hi)
+                kinds.append(kind)
+                pars.append(p)
+                mats.append(mat)
+            ends.append(len(kinds))
+            boxes.append(np.r_[(lo_o + hi_o) / 2, (hi_o - lo_o) / 2])
     obj_box = np.array(boxes, dtype=np.float64).reshape(-1, 6)
     lo_all = (obj_box[:, :3] - obj_box[:, 3:]).min(axis=0)
     hi_all = (obj_box[:, :3] + obj_box[:, 3:]).max(axis=0)
@@ -403,6 +424,12 @@ def compile_scene(layout: Layout, season: str) -> Scene:
     np.add.at(cell_ptr, cells_a + 1, 1)
     cell_ptr = np.cumsum(cell_ptr)
 
+    res, margin = HEIGHT_MAP_RES_M, HEIGHT_MAP_MARGIN_M
+    hx0, hy0 = x0 - margin, y0 - margin
+    gxs = hx0 + res * np.arange(int(np.ceil((nx * cell + 2 * margin) / res)) + 1)
+    gys = hy0 + res * np.arange(int(np.ceil((ny * cell + 2 * margin) / res)) + 1)
+    hmap = np.ascontiguousarray(layout.height(gxs[None, :], gys[:, None]))
+
     cfg = layout.cfg
     grass_h, litter_strip, litter_else = GROUND_COVER[season]
     a, kb, ph = layout.bend
@@ -421,5 +448,6 @@ def compile_scene(layout: Layout, season: str) -> Scene:
         grid_x0=float(x0), grid_y0=float(y0), cell=cell, nx=nx, ny=ny,
         cell_ptr=cell_ptr, cell_obj=objs_a.astype(np.int32),
         z_top=float(hi_all[2]),
-        terrain=np.ascontiguousarray(layout.terrain), slope_max=layout.slope_max, ground_par=ground_par,
+        terrain=np.ascontiguousarray(layout.terrain), hmap=hmap, hmeta=np.array([hx0, hy0, res]),
+        slope_max=1.5 * layout.slope_max, ground_par=ground_par,
     )

@@ -36,7 +36,7 @@ _INV53 = 1.0 / 9007199254740992.0
 _INF = 1e30
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _mix(z):
     """splitmix64 finaliser: a well-spread 64-bit hash of a 64-bit counter."""
     z = (z ^ (z >> _S30)) * _M1
@@ -44,16 +44,35 @@ def _mix(z):
     return z ^ (z >> _S31)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _unit(key, salt):
     """Uniform number in (0, 1] from a ray key and a salt."""
     h = _mix(key ^ (np.uint64(salt) * _GOLD + np.uint64(0x632BE59BD9B4E019)))
     return (np.float64(h >> _S11) + 1.0) * _INV53
 
 
-@njit(cache=True, inline="always")
-def _terrain(x, y, terr):
-    """Ground height and its gradient at (x, y): a sum of plane waves, rows of (amp, kx, ky, phase)."""
+@njit(cache=True)
+def _terrain(x, y, terr, hmap, hmeta):
+    """Ground height and gradient at (x, y).
+
+    Inside the sampled height map (hmeta = x0, y0, resolution) bilinear interpolation of it;
+    elsewhere the closed form, a sum of plane waves, rows of terr = (amp, kx, ky, phase).
+    """
+    fx = (x - hmeta[0]) / hmeta[2]
+    fy = (y - hmeta[1]) / hmeta[2]
+    if fx >= 0.0 and fy >= 0.0 and fx < hmap.shape[1] - 1 and fy < hmap.shape[0] - 1:
+        i = np.int64(fx)
+        j = np.int64(fy)
+        u = fx - i
+        v = fy - j
+        h00 = hmap[j, i]
+        h10 = hmap[j, i + 1]
+        h01 = hmap[j + 1, i]
+        h11 = hmap[j + 1, i + 1]
+        h = (h00 * (1.0 - u) + h10 * u) * (1.0 - v) + (h01 * (1.0 - u) + h11 * u) * v
+        gx = ((h10 - h00) * (1.0 - v) + (h11 - h01) * v) / hmeta[2]
+        gy = ((h01 - h00) * (1.0 - u) + (h11 - h10) * u) / hmeta[2]
+        return h, gx, gy
     h = 0.0
     gx = 0.0
     gy = 0.0
@@ -70,7 +89,7 @@ def _terrain(x, y, terr):
 
 
 @njit(cache=True)
-def _ground_t(ox, oy, oz, dx, dy, dz, terr, slope_max, tmax):
+def _ground_t(ox, oy, oz, dx, dy, dz, terr, hmap, hmeta, slope_max, tmax):
     """Distance along the ray to the height-field ground (or _INF): safeguarded Newton, then regula falsi."""
     dxy = np.sqrt(dx * dx + dy * dy)
     rate = -dz + slope_max * dxy  # fastest rate at which the height above ground can shrink
@@ -81,7 +100,7 @@ def _ground_t(ox, oy, oz, dx, dy, dz, terr, slope_max, tmax):
         h_max += abs(terr[k, 0])
     if oz + dz * tmax > h_max:  # still above the highest possible ground at the range limit
         return _INF
-    h, gx, gy = _terrain(ox, oy, terr)
+    h, gx, gy = _terrain(ox, oy, terr, hmap, hmeta)
     f = oz - h
     if f <= 0.0:
         return _INF
@@ -100,7 +119,7 @@ def _ground_t(ox, oy, oz, dx, dy, dz, terr, slope_max, tmax):
         t_new = t + step
         if t_new > tmax:
             t_new = tmax
-        h, gx, gy = _terrain(ox + dx * t_new, oy + dy * t_new, terr)
+        h, gx, gy = _terrain(ox + dx * t_new, oy + dy * t_new, terr, hmap, hmeta)
         f_new = oz + dz * t_new - h
         if f_new <= 0.0:
             if f_new > -1e-4:
@@ -122,7 +141,7 @@ def _ground_t(ox, oy, oz, dx, dy, dz, terr, slope_max, tmax):
     side = 0
     for _ in range(12):
         tm = lo + (hi - lo) * f_lo / (f_lo - f_hi)
-        h, gx, gy = _terrain(ox + dx * tm, oy + dy * tm, terr)
+        h, gx, gy = _terrain(ox + dx * tm, oy + dy * tm, terr, hmap, hmeta)
         fm = oz + dz * tm - h
         if abs(fm) < 1e-4:
             return tm
@@ -141,7 +160,7 @@ def _ground_t(ox, oy, oz, dx, dy, dz, terr, slope_max, tmax):
     return lo + (hi - lo) * f_lo / (f_lo - f_hi)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _capsule(ox, oy, oz, dx, dy, dz, p):
     """Nearest positive hit of a unit ray with the capsule p[0:3]-p[3:6], radius p[6] (or _INF)."""
     bax = p[3] - p[0]
@@ -180,7 +199,7 @@ def _capsule(ox, oy, oz, dx, dy, dz, p):
     return t if t > 0.0 else _INF
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _slab(ox, oy, oz, dx, dy, dz, cx, cy, cz, hx, hy, hz):
     """Entry and exit distance of a ray through an axis-aligned box given by centre and half sizes."""
     t0 = -_INF
@@ -215,7 +234,7 @@ def _slab(ox, oy, oz, dx, dy, dz, cx, cy, cz, hx, hy, hz):
     return t0, t1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _medium(t0, t1, p, key, prim, leaf_mat, wood_mat):
     """Beer-Lambert free-path hit inside [t0, t1] of a medium with extinction p[7] (leaf) + p[8] (wood)."""
     if t1 <= 0.0 or t1 <= t0:
@@ -277,7 +296,7 @@ def cast_rays(
     origins, rots, dirs, seed, scan_ids,
     obj_box, obj_start, obj_end, prim_kind, prim_par, prim_mat,
     grid_x0, grid_y0, cell, nx, ny, cell_ptr, cell_obj, z_top,
-    terr, slope_max, ground_par, refl,
+    terr, hmap, hmeta, slope_max, ground_par, refl,
     min_range, max_range, range_noise, dropout,
     out_range, out_mat, out_int,
 ):
@@ -326,7 +345,7 @@ def cast_rays(
         t_best = max_range
         mat_best = 0
         # ground, with grass (a thin medium) or leaf litter on top
-        tg = _ground_t(ox, oy, oz, dx, dy, dz, terr, slope_max, max_range)
+        tg = _ground_t(ox, oy, oz, dx, dy, dz, terr, hmap, hmeta, slope_max, max_range)
         if tg < t_best:
             px = ox + dx * tg
             py = oy + dy * tg
