@@ -18,6 +18,14 @@ def _link_latest(runs: Path, target: Path) -> None:
     os.replace(tmp, runs / "latest")
 
 
+#: Demo-only settings on top of the preset, so `make demo` fits in 15 minutes on a 2-core CPU:
+#: 1024 points per scan instead of the quick preset's 4096 and a fixed step budget.
+DEMO_OVERRIDES: dict[str, dict] = {
+    "quick": {"model.num_points": 1024, "train.max_steps": 150, "train.val_every": 1},
+    "tiny": {},
+}
+
+
 def run_demo(preset: str = "quick", runs: str | Path = "runs", seed: int = 0, device: str = "cpu",
              scancontext: bool = True, progress: bool = True, console=None, overrides: dict | None = None) -> Path:
     """Run the whole pipeline and return the report folder runs/<timestamp>/."""
@@ -29,7 +37,7 @@ def run_demo(preset: str = "quick", runs: str | Path = "runs", seed: int = 0, de
     runs = Path(runs)
     cfg = load_config(preset, overrides={"train.seed": seed, "train.device": device,
                                          "model.backbone": "pointnet", "model.aggregator": "orchnet",
-                                         **(overrides or {})})
+                                         **DEMO_OVERRIDES.get(preset, {}), **(overrides or {})})
     say = console.print if console is not None else (lambda *a, **k: None)
     say(f"[bold]1/4 simulating the '{preset}' orchard (autumn + summer; reused when cached)[/bold]")
     seasons = simulated_orchard(preset, seed, runs / ".cache" / "sim", cfg, progress=progress)

@@ -49,15 +49,20 @@ class MethodResult:
                 "cross_season": None if self.cross_season is None else self.cross_season.to_dict()}
 
 
+def sim_cache_folder(preset: str, seed: int, cfg, cache: str | Path) -> Path:
+    """Cache folder of one simulation: keyed by preset, seed and the full sim settings."""
+    key = hashlib.sha1(json.dumps({"preset": preset, "seed": seed, "sim": cfg.sim.model_dump(mode="json")},
+                                  sort_keys=True).encode()).hexdigest()[:12]
+    return Path(cache) / f"{preset}-seed{seed}-{key}"
+
+
 def simulated_orchard(preset: str, seed: int, cache: str | Path, config=None, progress: bool = True) -> dict[str, Path]:
     """Both seasons of the simulator preset, reused from `cache` when an identical simulation exists."""
     from orchnet.config import load_config
     from orchnet.sim import simulate
 
     cfg = config if config is not None else load_config(preset)
-    key = hashlib.sha1(json.dumps({"preset": preset, "seed": seed, "sim": cfg.sim.model_dump(mode="json")},
-                                  sort_keys=True).encode()).hexdigest()[:12]
-    folder = Path(cache) / f"{preset}-seed{seed}-{key}"
+    folder = sim_cache_folder(preset, seed, cfg, cache)
     seasons = {s: folder / s for s in ("autumn", "summer")}
     if all((p / "meta.yaml").is_file() for p in seasons.values()):
         return seasons
@@ -186,8 +191,10 @@ def write_report(results: list[MethodResult], out: Path, title: str, extra: dict
         first = next(getattr(r, exp) for r in results if getattr(r, exp) is not None)
         parts += [f"## {label}", "", f"{first.n_queries} queries, {first.n_frames} frames, window {first.window}.", "",
                   results_table(results, exp), ""]
-    lines = [f"- {NAMES.get(r.backbone, r.backbone)} + {NAMES[r.aggregator]}: training {r.train_seconds:.0f} s"
-             f" ({r.train.get('steps', 0)} steps), evaluation {r.eval_seconds:.0f} s" for r in results]
+    lines = [f"- Scan Context: evaluation {r.eval_seconds:.0f} s (no training)" if r.aggregator == "scancontext" else
+             f"- {NAMES[r.backbone]} + {NAMES[r.aggregator]}: training {r.train_seconds:.0f} s"
+             f" ({r.train.get('steps', 0)} steps, {r.train.get('epochs', 0)} epochs), evaluation {r.eval_seconds:.0f} s"
+             for r in results]
     parts += ["## Timing", ""] + lines + [""]
     if extra:
         parts += ["## Settings", "", "```json", json.dumps(extra, indent=2), "```", ""]
