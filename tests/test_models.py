@@ -9,6 +9,15 @@ from orchnet.models import AGGREGATORS, BACKBONES, build_model, build_model_from
 from orchnet.models.aggregators import GeM, MAC, NetVLAD, ORCHNetHead, SPoC
 from orchnet.settings.model import ModelConfig
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: one intra-op thread avoids OpenMP spin-waiting on a busy 2-core machine (5x faster)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
 AGGS = ["mac", "spoc", "gem", "netvlad", "orchnet"]
 SMALL = dict(pointnet_mlp=[16, 32], local_dim=24, netvlad_clusters=4)
 
@@ -153,7 +162,7 @@ def test_resnet50_local_feature_shape():
 @pytest.mark.parametrize("agg", AGGS)
 def test_small_resnet_every_aggregator(agg):
     torch.manual_seed(0)
-    m = build_model("resnet50", agg, out_dim=16, resnet_width=8, bev_size=64, netvlad_clusters=4)
-    out = m(torch.rand(2, 3, 64, 64))
+    m = build_model("resnet50", agg, out_dim=16, resnet_width=8, bev_size=32, netvlad_clusters=4)
+    out = m(torch.rand(2, 3, 32, 32))
     assert out.shape == (2, 16)
     out.sum().backward()

@@ -7,6 +7,15 @@ import torch
 from orchnet.models import build_model
 from orchnet.models.fuse import FusedNet, FusedResNet50, fuse_for_inference, onednn_fusion_available
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: one intra-op thread avoids OpenMP spin-waiting on a busy 2-core machine (5x faster)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
 AGGS = ["mac", "spoc", "gem", "netvlad", "orchnet"]
 
 
@@ -21,19 +30,19 @@ def _randomise_bn(model: torch.nn.Module, seed: int = 0) -> None:
                 m.bias.copy_(torch.rand(m.num_features, generator=g) - 0.5)
 
 
-@pytest.mark.parametrize("agg", AGGS)
-@pytest.mark.parametrize("tnet", [False, True])
+@pytest.mark.parametrize("agg,tnet", [(a, False) for a in AGGS] + [("orchnet", True), ("mac", True)])
 def test_fused_pointnet_equals_unfused(agg, tnet):
     torch.manual_seed(0)
-    m = build_model("pointnet", agg, num_points=5000, out_dim=16, pointnet_mlp=[16, 32], local_dim=24,
+    m = build_model("pointnet", agg, num_points=2500, out_dim=16, pointnet_mlp=[16, 32], local_dim=24,
                     netvlad_clusters=4, tnet=tnet, normalize=False).eval()
     _randomise_bn(m)
     if agg == "orchnet":
         with torch.no_grad():
             m.aggregator.gem.p.fill_(2.7)  # a non-integer p as after training
-    x = torch.randn(3, 5000, 3)  # 5000 points: more than one 4096-point chunk in the streaming head
+    x = torch.randn(3, 2500, 3)
     f = m.fuse()
     assert isinstance(f, FusedNet)
+    f.chunk = 1000  # several chunks, the last one partial, through the streaming ORCHNet pools
     with torch.no_grad():
         ref = m(x)
         out = f(x)

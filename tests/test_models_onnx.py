@@ -11,8 +11,19 @@ from orchnet.models import build_model, build_model_from_config
 from orchnet.models.onnx import example_input, export_onnx
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: one intra-op thread avoids OpenMP spin-waiting on a busy 2-core machine (5x faster)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _run(path, x: torch.Tensor) -> np.ndarray:
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     return sess.run(["descriptor"], {"input": x.numpy()})[0]
 
 
@@ -51,7 +62,8 @@ def _save_checkpoint(path, model, cfg) -> None:
         save_checkpoint(path, model, cfg)
 
 
-def test_export_onnx_cli(tmp_path):
+def test_export_onnx_cli(tmp_path, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the CLI runs in a subprocess; see _one_thread
     cfg = load_config("tiny", overrides={"model.aggregator": "orchnet"})
     torch.manual_seed(1)
     model = build_model_from_config(cfg.model).eval()
