@@ -28,7 +28,7 @@ def main() -> None:
     args = ap.parse_args()
     cfg = load_config(args.preset).sim.model_copy(update={"n_azimuth": VLP32C_N_AZIMUTH, "max_range_m": 200.0})
     layout = build_layout(cfg, 0)
-    total_scans, total_time, lines = 0, 0.0, []
+    total_scans, total_time, total_cpu, lines = 0, 0.0, 0.0, []
     for season in ("autumn", "summer"):
         traj = make_trajectory(layout, season, 0)
         caster = ScanCaster(compile_scene(layout, season), cfg, 0)
@@ -37,21 +37,29 @@ def main() -> None:
         caster.cast_batch(traj.poses[warm], warm)
         bs = caster.batch_size()
         t0 = time.perf_counter()
+        c0 = time.process_time()
         n_pts = 0
         for i0 in range(0, len(timed), bs):
             ids = timed[i0:i0 + bs]
             rng, _, _ = caster.cast_batch(traj.poses[ids], ids)
             n_pts += int((rng > 0).sum())
         dt = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         total_scans += len(timed)
         total_time += dt
-        lines.append(f"  {season}: {len(timed) / dt:6.1f} scans/s, {n_pts / len(timed):.0f} points a scan")
+        total_cpu += cpu
+        lines.append(f"  {season}: {len(timed) / dt:6.1f} scans/s, {1e3 * cpu / len(timed):.0f} CPU-ms a scan, "
+                     f"{n_pts / len(timed):.0f} points a scan")
     rate = total_scans / total_time
     print(f"orchnet-sim, preset {args.preset} orchard, {len(caster.rays)} firings a scan, "
           f"{numba.get_num_threads()} threads ({numba.threading_layer()})")
     print("\n".join(lines))
     print(f"overall: {rate:.1f} scans/s = {rate / VLP32C_RATE_HZ:.2f} x the VLP-32C real-time rate of "
-          f"{VLP32C_RATE_HZ:g} Hz")
+          f"{VLP32C_RATE_HZ:g} Hz (wall clock, on a machine shared with whatever else runs)")
+    # CPU time does not count the time other processes hold the cores: the rate the cores give
+    cpu_rate = total_scans / total_cpu * numba.get_num_threads()
+    print(f"CPU-time bound: {cpu_rate:.1f} scans/s = {cpu_rate / VLP32C_RATE_HZ:.2f} x real time if all "
+          f"{numba.get_num_threads()} threads had a core to themselves")
 
 
 if __name__ == "__main__":

@@ -34,7 +34,10 @@ class SimConfig(Section):
 
     # the run
     speed_mps: float = Field(1.0, gt=0, le=10, description="robot speed, metres per second")
-    scan_rate_hz: float = Field(10.0, gt=0, description="scans per second (VLP-32C: 10 Hz)")
+    summer_speed_mps: Optional[float] = Field(None, gt=0, le=10,
+                                              description="robot speed in the summer run (default: speed_mps)")
+    scan_rate_hz: float = Field(10.0, gt=0, description="sweeps per second (VLP-32C: 10 Hz)")
+    keep_every: int = Field(1, ge=1, le=100, description="keep every k-th sweep (a recording decimated to rate/k)")
     autumn_laps: float = Field(3.0, gt=0, description="laps over all lanes in the autumn run (revisits)")
     summer_laps: float = Field(1.3, gt=0, description="laps over all lanes in the summer run")
     rtk_noise_m: float = Field(0.0, ge=0, description="std of RTK-like noise added to the written positions, metres")

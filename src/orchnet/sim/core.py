@@ -46,7 +46,7 @@ class ScanCaster:
             np.ascontiguousarray(poses[:, :3, 3]), np.ascontiguousarray(poses[:, :3, :3]),
             self.rays.dirs, int(self.seed), np.asarray(scan_ids, dtype=np.int64).reshape(n_s),
             sc.obj_box, sc.obj_start, sc.obj_end, sc.prim_kind, sc.prim_par, sc.prim_mat,
-            sc.grid_x0, sc.grid_y0, sc.cell, sc.nx, sc.ny, sc.cell_ptr, sc.cell_obj, sc.z_top,
+            sc.grid_x0, sc.grid_y0, sc.cell, sc.nx, sc.ny, sc.cell_ptr, sc.cell_obj, sc.cell_ztop, sc.z_top,
             sc.terrain, sc.hmap, sc.hmeta, sc.slope_max, sc.ground_par, L.REFLECTIVITY,
             cfg.min_range_m, cfg.max_range_m, cfg.range_noise_m, cfg.dropout,
             out_range, out_mat, out_int,

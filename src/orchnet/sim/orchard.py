@@ -342,6 +342,7 @@ class Scene:
     ny: int
     cell_ptr: np.ndarray
     cell_obj: np.ndarray
+    cell_ztop: np.ndarray
     z_top: float
     terrain: np.ndarray
     hmap: np.ndarray
@@ -423,6 +424,8 @@ def compile_scene(layout: Layout, season: str) -> Scene:
     cell_ptr = np.zeros(nx * ny + 1, dtype=np.int64)
     np.add.at(cell_ptr, cells_a + 1, 1)
     cell_ptr = np.cumsum(cell_ptr)
+    cell_ztop = np.full(nx * ny, -1e30)
+    np.maximum.at(cell_ztop, cells_a, obj_box[objs_a, 2] + obj_box[objs_a, 5])
 
     res, margin = HEIGHT_MAP_RES_M, HEIGHT_MAP_MARGIN_M
     hx0, hy0 = x0 - margin, y0 - margin
@@ -446,7 +449,7 @@ def compile_scene(layout: Layout, season: str) -> Scene:
         prim_par=np.array(pars, dtype=np.float64).reshape(-1, N_PARAMS),
         prim_mat=np.array(mats, dtype=np.int8),
         grid_x0=float(x0), grid_y0=float(y0), cell=cell, nx=nx, ny=ny,
-        cell_ptr=cell_ptr, cell_obj=objs_a.astype(np.int32),
+        cell_ptr=cell_ptr, cell_obj=objs_a.astype(np.int32), cell_ztop=cell_ztop,
         z_top=float(hi_all[2]),
         terrain=np.ascontiguousarray(layout.terrain), hmap=hmap, hmeta=np.array([hx0, hy0, res]),
         slope_max=1.5 * layout.slope_max, ground_par=ground_par,

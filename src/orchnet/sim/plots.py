@@ -27,13 +27,14 @@ def _bev(ax, points: np.ndarray, title: str, half: float = 15.0) -> None:
     keep = (np.abs(points[:, 0]) <= half) & (np.abs(points[:, 1]) <= half)
     p = points[keep]
     order = np.argsort(p[:, 2])
-    ax.scatter(p[order, 0], p[order, 1], c=p[order, 2], s=0.3, cmap="viridis", vmin=-1.0, vmax=2.5,
+    ax.set_facecolor("black")
+    ax.scatter(p[order, 0], p[order, 1], c=p[order, 2], s=0.6, cmap="turbo", vmin=-0.8, vmax=2.8,
                rasterized=True, linewidths=0)
     ax.set_xlim(-half, half)
     ax.set_ylim(-half, half)
     ax.set_aspect("equal")
     ax.set_title(title, fontsize=9)
-    ax.set_xlabel("x [m]")
+    ax.set_xlabel("x [m] (colour: height in the sensor frame, -0.8 .. 2.8 m)")
     ax.set_ylabel("y [m]")
 
 

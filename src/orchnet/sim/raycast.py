@@ -36,7 +36,7 @@ _INV53 = 1.0 / 9007199254740992.0
 _INF = 1e30
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _mix(z):
     """splitmix64 finaliser: a well-spread 64-bit hash of a 64-bit counter."""
     z = (z ^ (z >> _S30)) * _M1
@@ -44,14 +44,14 @@ def _mix(z):
     return z ^ (z >> _S31)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _unit(key, salt):
     """Uniform number in (0, 1] from a ray key and a salt."""
     h = _mix(key ^ (np.uint64(salt) * _GOLD + np.uint64(0x632BE59BD9B4E019)))
     return (np.float64(h >> _S11) + 1.0) * _INV53
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _terrain(x, y, terr, hmap, hmeta):
     """Ground height and gradient at (x, y).
 
@@ -88,7 +88,7 @@ def _terrain(x, y, terr, hmap, hmeta):
     return h, gx, gy
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _ground_t(ox, oy, oz, dx, dy, dz, terr, hmap, hmeta, slope_max, tmax):
     """Distance along the ray to the height-field ground (or _INF): safeguarded Newton, then regula falsi."""
     dxy = np.sqrt(dx * dx + dy * dy)
@@ -160,7 +160,7 @@ def _ground_t(ox, oy, oz, dx, dy, dz, terr, hmap, hmeta, slope_max, tmax):
     return lo + (hi - lo) * f_lo / (f_lo - f_hi)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _capsule(ox, oy, oz, dx, dy, dz, p):
     """Nearest positive hit of a unit ray with the capsule p[0:3]-p[3:6], radius p[6] (or _INF)."""
     bax = p[3] - p[0]
@@ -199,7 +199,7 @@ def _capsule(ox, oy, oz, dx, dy, dz, p):
     return t if t > 0.0 else _INF
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _slab(ox, oy, oz, dx, dy, dz, cx, cy, cz, hx, hy, hz):
     """Entry and exit distance of a ray through an axis-aligned box given by centre and half sizes."""
     t0 = -_INF
@@ -234,7 +234,7 @@ def _slab(ox, oy, oz, dx, dy, dz, cx, cy, cz, hx, hy, hz):
     return t0, t1
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _medium(t0, t1, p, key, prim, leaf_mat, wood_mat):
     """Beer-Lambert free-path hit inside [t0, t1] of a medium with extinction p[7] (leaf) + p[8] (wood)."""
     if t1 <= 0.0 or t1 <= t0:
@@ -251,7 +251,7 @@ def _medium(t0, t1, p, key, prim, leaf_mat, wood_mat):
     return t0 + s, mat
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _prim_hit(ox, oy, oz, dx, dy, dz, kind, p, mat, key, prim, wood_mat):
     """Nearest hit distance and material of a ray with one primitive (_INF, 0 when missed)."""
     if kind == PRIM_CAPSULE:
@@ -291,11 +291,11 @@ def _prim_hit(ox, oy, oz, dx, dy, dz, kind, p, mat, key, prim, wood_mat):
     return _medium(t0, t1, p, key, prim, mat, wood_mat)
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=True)
 def cast_rays(
     origins, rots, dirs, seed, scan_ids,
     obj_box, obj_start, obj_end, prim_kind, prim_par, prim_mat,
-    grid_x0, grid_y0, cell, nx, ny, cell_ptr, cell_obj, z_top,
+    grid_x0, grid_y0, cell, nx, ny, cell_ptr, cell_obj, cell_ztop, z_top,
     terr, hmap, hmeta, slope_max, ground_par, refl,
     min_range, max_range, range_noise, dropout,
     out_range, out_mat, out_int,
@@ -413,7 +413,11 @@ def cast_rays(
                     break
                 t_exit = min(tmx, tmy)
                 c = iy * nx + ix
-                for k in range(cell_ptr[c], cell_ptr[c + 1]):
+                # a rising ray above everything in this cell cannot hit anything here
+                k_end = cell_ptr[c + 1]
+                if dz > 0.0 and oz + dz * t_enter > cell_ztop[c]:
+                    k_end = cell_ptr[c]
+                for k in range(cell_ptr[c], k_end):
                     o = cell_obj[k]
                     b0, b1 = _slab(ox, oy, oz, dx, dy, dz, obj_box[o, 0], obj_box[o, 1], obj_box[o, 2],
                                    obj_box[o, 3], obj_box[o, 4], obj_box[o, 5])

@@ -114,7 +114,9 @@ def make_trajectory(layout: Layout, season: str, seed: int) -> Trajectory:
     keep = np.r_[True, seg > 1e-9]
     pts = pts[keep]
     arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
-    ds = cfg.speed_mps / cfg.scan_rate_hz
+    speed = cfg.summer_speed_mps if season == "summer" and cfg.summer_speed_mps else cfg.speed_mps
+    dt = cfg.keep_every / cfg.scan_rate_hz  # time between kept sweeps
+    ds = speed * dt
     s = np.arange(0.0, arc[-1], ds)
     if cfg.max_frames is not None:
         s = s[: cfg.max_frames]
@@ -139,5 +141,5 @@ def make_trajectory(layout: Layout, season: str, seed: int) -> Trajectory:
     poses[:, :3, 3] = ground + rot[:, :, 2] * cfg.mount_height_m
     rows = row_labels(layout, ground[:, :2])
     lanes = np.where(rows < layout.n_lanes, rows, -1)
-    timestamps = np.arange(len(s), dtype=np.float64) / cfg.scan_rate_hz
+    timestamps = np.arange(len(s), dtype=np.float64) * dt
     return Trajectory(poses, timestamps, rows, lanes, plan)
