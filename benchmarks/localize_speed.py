@@ -24,7 +24,7 @@ import torch
 
 from orchnet.config import load_config
 from orchnet.localize.amcl import Amcl, scan_log_likelihood
-from orchnet.localize.gridmap import OCCUPIED, GridMap, band_points
+from orchnet.localize.gridmap import OCCUPIED, GridMap, scan_band
 from orchnet.localize.proposals import DescriptorProposer
 from orchnet.localize.run import subsample_points
 from orchnet.settings.localize import LocalizeConfig
@@ -119,7 +119,7 @@ def main() -> None:
             t_all = time.perf_counter()
         odom = odom + np.array([0.2, 0.0, 0.01])
         t0 = time.perf_counter()
-        pts = subsample_points(band_points(raw, cfg.map_z_min, cfg.map_z_max, cfg.laser_max_range),
+        pts = subsample_points(scan_band(raw, cfg),
                                cfg.laser_point_stride, pts_rng)[:, :2].astype(np.float64)
         t1 = time.perf_counter()
         desc = proposer.descriptor(raw)

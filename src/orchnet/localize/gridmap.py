@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 import yaml
 from scipy.ndimage import distance_transform_edt
@@ -135,19 +136,75 @@ def _outside_log_p(z_hit: float, z_rand: float, sigma_hit: float, max_dist: floa
     return float(np.log(max(p, 1e-300)))
 
 
-def band_points(points: np.ndarray, z_min: float, z_max: float, max_range: float, min_range: float = 0.5) -> np.ndarray:
-    """Points (M, >=3) sensor frame -> (m, 3) of those in the height band and within the range ring."""
+@numba.njit(cache=True)
+def _height_above_ground(x, y, z, cell, half):  # pragma: no cover - compiled
+    n = 2 * half + 1
+    ground = np.full((n, n), np.inf)
+    ii = np.empty(len(x), dtype=np.int64)
+    jj = np.empty(len(x), dtype=np.int64)
+    for k in range(len(x)):
+        i = min(max(int(np.floor(y[k] / cell)) + half, 0), n - 1)
+        j = min(max(int(np.floor(x[k] / cell)) + half, 0), n - 1)
+        ii[k], jj[k] = i, j
+        if z[k] < ground[i, j]:
+            ground[i, j] = z[k]
+    # lowest point of the 3x3 block: cells under a tree see trunk and canopy but little ground
+    low = ground.copy()
+    for i in range(n):
+        for j in range(n):
+            m = ground[i, j]
+            for di in range(-1, 2):
+                for dj in range(-1, 2):
+                    a, b = i + di, j + dj
+                    if 0 <= a < n and 0 <= b < n and ground[a, b] < m:
+                        m = ground[a, b]
+            low[i, j] = m
+    out = np.empty(len(x))
+    for k in range(len(x)):
+        out[k] = z[k] - low[ii[k], jj[k]]
+    return out
+
+
+def height_above_ground(points: np.ndarray, cell: float, max_range: float) -> np.ndarray:
+    """(M,) height in metres of each sensor-frame point (M, >=3) above the local ground.
+
+    The ground of a `cell`-metre cell is the lowest point in it and its 8 neighbours, which
+    follows slopes and undulations that a fixed sensor-frame band would cut into.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    half = int(np.ceil(max_range / cell)) + 1
+    return _height_above_ground(np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
+                                np.ascontiguousarray(pts[:, 2]), float(cell), half)
+
+
+def band_points(points: np.ndarray, z_min: float, z_max: float, max_range: float, min_range: float = 0.5,
+                ground_cell: float = 1.0) -> np.ndarray:
+    """Points (M, >=3) sensor frame -> (m, 3) of those in the height band and within the range ring.
+
+    With ground_cell > 0 the band [z_min, z_max] is height above the local ground (see
+    `height_above_ground`); with 0 it is the sensor-frame z.
+    """
     pts = np.asarray(points)[:, :3]
     r2 = pts[:, 0] ** 2 + pts[:, 1] ** 2
-    keep = (pts[:, 2] >= z_min) & (pts[:, 2] <= z_max) & (r2 <= max_range**2) & (r2 >= min_range**2)
-    return pts[keep]
+    ring = (r2 <= max_range**2) & (r2 >= min_range**2)
+    pts = pts[ring]
+    if len(pts) == 0:
+        return pts
+    h = height_above_ground(pts, ground_cell, max_range) if ground_cell > 0 else pts[:, 2]
+    return pts[(h >= z_min) & (h <= z_max)]
+
+
+def scan_band(points: np.ndarray, cfg: "LocalizeConfig") -> np.ndarray:
+    """The band points of one scan with the settings of cfg (band_z_min/max, ground_cell_m, laser_max_range)."""
+    return band_points(points, cfg.band_z_min, cfg.band_z_max, cfg.laser_max_range, cfg.laser_min_range,
+                       cfg.ground_cell_m)
 
 
 def build_map(seq: "Sequence", cfg: "LocalizeConfig", progress: bool = False) -> GridMap:
     """Occupancy map from a mapping run: band points of every `map_frame_stride`-th scan placed by the reference poses.
 
-    Occupied: cells with at least `map_min_hits` points. Free: other cells within `laser_max_range`
-    of the mapping path (what the sensor saw). Unknown: the rest.
+    Occupied: cells with at least `map_min_hits` points. Free: other cells within `free_radius_m`
+    of the mapping path (where a robot can plausibly be; a global start samples there). Unknown: the rest.
     """
     from orchnet.utils.progress import track
 
@@ -164,7 +221,7 @@ def build_map(seq: "Sequence", cfg: "LocalizeConfig", progress: bool = False) ->
     counts = np.zeros(h * w, dtype=np.int32)
     frames = range(0, len(seq), cfg.map_frame_stride)
     for f in track(frames, "building map", total=len(frames), enabled=progress):
-        pts = band_points(seq.scan(f), cfg.map_z_min, cfg.map_z_max, cfg.laser_max_range)
+        pts = scan_band(seq.scan(f), cfg)
         if len(pts) == 0:
             continue
         pose = seq.poses[f]
@@ -174,12 +231,12 @@ def build_map(seq: "Sequence", cfg: "LocalizeConfig", progress: bool = False) ->
         ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
         counts += np.bincount(i[ok] * w + j[ok], minlength=h * w).astype(np.int32)
     occ = counts.reshape(h, w) >= cfg.map_min_hits
-    # free space: what lies within sensor range of the path (no ray casting: orchards are open)
+    # free space: near the mapping path (no ray casting; the far field is unknown, not free)
     path = np.zeros((h, w), dtype=bool)
     pi = np.clip(np.floor((pos[:, 1] - oy) / res).astype(np.int64), 0, h - 1)
     pj = np.clip(np.floor((pos[:, 0] - ox) / res).astype(np.int64), 0, w - 1)
     path[pi, pj] = True
-    seen = distance_transform_edt(~path) * res <= cfg.laser_max_range
+    seen = distance_transform_edt(~path) * res <= cfg.free_radius_m
     cells = np.full((h, w), UNKNOWN, dtype=np.int8)
     cells[seen] = FREE
     cells[occ] = OCCUPIED

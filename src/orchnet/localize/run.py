@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from orchnet.localize.amcl import Amcl
-from orchnet.localize.gridmap import GridMap, band_points
+from orchnet.localize.gridmap import GridMap, scan_band
 from orchnet.localize.metrics import in_row_share, summarize
 from orchnet.localize.odometry import wrap_angle
 from orchnet.localize.proposals import LoopProposer
@@ -48,7 +48,7 @@ def scan_points_2d(seq: "Sequence", cfg: LocalizeConfig, rng: np.random.Generato
 
     out = []
     for i in track(range(len(seq)), "reading query scans", total=len(seq), enabled=progress):
-        pts = band_points(seq.scan(i), cfg.map_z_min, cfg.map_z_max, cfg.laser_max_range)
+        pts = scan_band(seq.scan(i), cfg)
         out.append(np.ascontiguousarray(subsample_points(pts, cfg.laser_point_stride, rng)[:, :2], dtype=np.float64))
     return out
 

@@ -43,8 +43,11 @@ class LocalizeConfig(Section):
     # --- 2-D map ---
     map_resolution: float = Field(0.1, gt=0)  # metres per cell
     map_margin: float = Field(5.0, ge=0)  # metres of free border around the mapped points
-    map_z_min: float = -0.6  # height band in the sensor frame (metres): trunks and canopy, no ground
-    map_z_max: float = 2.5
+    band_z_min: float = 0.3  # height band (metres above the local ground): trunks and canopy, no ground
+    band_z_max: float = 3.0
+    ground_cell_m: float = Field(1.0, ge=0)  # local-ground cells; 0: the band is sensor-frame z instead
+    laser_min_range: float = Field(1.0, ge=0)  # metres; closer points (the robot itself) are dropped
+    free_radius_m: float = Field(10.0, gt=0)  # free (sampled at a global start) = within this of the mapping path
     map_min_hits: int = Field(2, ge=1)  # points a cell needs to be occupied
     map_frame_stride: int = Field(1, ge=1)  # use every k-th frame of the mapping run
     row_fill_m: float = Field(1.0, ge=0)  # closing radius that joins a row's trees into one "tree row" region
@@ -80,6 +83,6 @@ class LocalizeConfig(Section):
     def _check(self) -> "LocalizeConfig":
         if self.min_particles > self.max_particles:
             raise ValueError(f"min_particles ({self.min_particles}) > max_particles ({self.max_particles})")
-        if self.map_z_min >= self.map_z_max:
-            raise ValueError(f"map_z_min ({self.map_z_min}) must be below map_z_max ({self.map_z_max})")
+        if self.band_z_min >= self.band_z_max:
+            raise ValueError(f"band_z_min ({self.band_z_min}) must be below band_z_max ({self.band_z_max})")
         return self
