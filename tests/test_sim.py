@@ -275,3 +275,32 @@ def test_info_plot_hook(tiny_orchard, tmp_path):
 
     paths = info_plots(load_sequence(tiny_orchard["autumn"]), tmp_path)
     assert paths and all(Path(p).stat().st_size > 5_000 for p in paths)
+
+
+def test_intensity_by_material_and_range():
+    cfg = tiny_cfg(n_azimuth=720)
+    lay = build_layout(cfg, 0)
+    traj = make_trajectory(lay, "summer", 0)
+    caster = ScanCaster(compile_scene(lay, "summer"), cfg, 0)
+    inside = np.nonzero(traj.lanes >= 0)[0]
+    rec, mat = caster.cast(traj.poses[inside[len(inside) // 2]], 0)
+    r = np.sqrt(rec["x"] ** 2 + rec["y"] ** 2 + rec["z"] ** 2)
+    near = (r > 1.5) & (r < 5.0)
+
+    def mean_int(m):
+        sel = near & (mat == m)
+        assert sel.sum() > 20, L.MATERIAL_NAMES[m]
+        return rec["intensity"][sel].mean()
+
+    leaf, bark = mean_int(L.MAT_LEAF), mean_int(L.MAT_BARK)
+    # reflectivity ratio leaf / bark (0.45 / 0.22), up to the +-15 % multiplicative noise
+    assert 1.6 < leaf / bark < 2.5
+    # weaker with range: leaves 12-40 m away return less than near ones (falloff 1/sqrt(1 + (r/40)^2))
+    far_leaf = (mat == L.MAT_LEAF) & (r > 12) & (r < 40)
+    def falloff(rr):
+        return np.mean(1 / np.sqrt(1 + (rr / 40) ** 2))
+
+    expected = falloff(r[far_leaf]) / falloff(r[near & (mat == L.MAT_LEAF)])
+    assert far_leaf.sum() > 20
+    assert abs(rec["intensity"][far_leaf].mean() / leaf - expected) < 0.05
+    assert expected < 0.97

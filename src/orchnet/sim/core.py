@@ -182,7 +182,7 @@ def _meta(cfg: SimConfig, preset: str, config: SimConfig | None, seed: int, seas
         "n_firings": int(cfg.n_azimuth * 32),
         "lanes": layout.n_lanes,
         "trees": int(len(layout.trees)),
-        "passes": [[int(k), int(d)] for k, d in traj.plan],
+        "passes": " ".join(f"{k}{'E' if d > 0 else 'W'}" for k, d in traj.plan),  # lane and heading (+x = E)
         "points_total": int(n_points),
         "row_labels": "lane k = 0..rows inside the block; west headland rows+1+k; east headland 2(rows+1)+k",
         "sim": cfg.model_dump(mode="json"),
