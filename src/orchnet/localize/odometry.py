@@ -85,6 +85,7 @@ def kiss_odometry(seq: "Sequence", cfg: "LocalizeConfig", progress: bool = False
     kcfg.data.min_range = cfg.kiss_min_range
     kcfg.data.deskew = False  # per-point times are not reliable across formats; scans are short (0.1 s)
     kcfg.mapping.voxel_size = cfg.kiss_voxel_size
+    kcfg.registration.max_num_iterations = cfg.kiss_max_iterations
     kcfg.registration.max_num_threads = 1  # the filters run beside it; threads only contend on small machines
     odom = KissICP(kcfg)
     poses = np.empty((len(seq), 4, 4), dtype=np.float64)

@@ -68,6 +68,7 @@ class LocalizeConfig(Section):
     kiss_max_range: float = Field(30.0, gt=0)
     kiss_min_range: float = Field(1.0, ge=0)
     kiss_voxel_size: float = Field(0.5, gt=0)
+    kiss_max_iterations: int = Field(50, ge=1)  # ICP iterations per scan (kiss-icp default 500; rarely converges faster in rows)
     # --- experiment ---
     odometry: Literal["kiss", "sim"] = "kiss"
     init: Literal["global", "known"] = "global"
