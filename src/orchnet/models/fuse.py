@@ -294,7 +294,8 @@ def fuse_for_inference(model: nn.Module) -> FusedNet:
     if isinstance(bb, PointNet):
         fbb: nn.Module = FusedPointNet(bb)
     elif isinstance(bb, ResNet50):
-        fbb = FusedResNet50(bb)
+        on_cpu = all(p.device.type == "cpu" for p in bb.parameters())
+        fbb = FusedResNet50(bb, onednn=None if on_cpu else False)  # oneDNN kernels are CPU-only
     else:
         raise TypeError(f"no fused path for backbone {type(bb).__name__}")
     agg = model.aggregator
