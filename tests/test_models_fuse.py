@@ -60,7 +60,11 @@ def test_fused_model_is_inference_only():
         f.train()
 
 
-def test_fused_resnet_equals_unfused():
+@pytest.mark.parametrize("sgemm_rows", [0, 512])
+def test_fused_resnet_equals_unfused(sgemm_rows, monkeypatch):
+    import orchnet.models.fuse as fuse_mod
+
+    monkeypatch.setattr(fuse_mod, "SGEMM_MAX_ROWS", sgemm_rows)  # 1 x 1 convs via oneDNN / via sgemm
     torch.manual_seed(0)
     m = build_model("resnet50", "orchnet", out_dim=16, resnet_width=8, bev_size=64, netvlad_clusters=4, normalize=False).eval()
     _randomise_bn(m)

@@ -209,6 +209,22 @@ def onednn_fusion_available() -> bool:
     return _ONEDNN_OK
 
 
+#: a 1 x 1 convolution over at most this many pixels (batch x H x W) runs as one sgemm on the
+#: channels-last view; measured faster than oneDNN's convolution for such short matrices
+SGEMM_MAX_ROWS = 512
+
+
+def _as_sgemm(conv: nn.Conv2d) -> bool:
+    return conv.kernel_size == (1, 1) and conv.stride == (1, 1) and conv.groups == 1
+
+
+def _sgemm_1x1(w_t: torch.Tensor, bias: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """1 x 1 conv of a channels-last x (B, C, H, W) as (B*H*W, C) @ (C, Cout) + b; returns channels-last."""
+    b, c, h, w = x.shape
+    rows = x.permute(0, 2, 3, 1).reshape(b * h * w, c)  # a view for channels-last memory
+    return torch.addmm(bias, rows, w_t).view(b, h, w, -1).permute(0, 3, 1, 2)
+
+
 class FusedBottleneck(nn.Module):
     def __init__(self, blk: Bottleneck, onednn: bool = False) -> None:
         super().__init__()
@@ -217,14 +233,29 @@ class FusedBottleneck(nn.Module):
         self.conv3 = fold_conv_bn(*blk.conv3)
         self.shortcut = fold_conv_bn(*blk.shortcut) if blk.shortcut is not None else None
         self.onednn = onednn
+        # (Cin, Cout) weights of the 1 x 1 convolutions for the sgemm path
+        for name in ("conv1", "conv3", "shortcut"):
+            conv = getattr(self, name)
+            if conv is not None and _as_sgemm(conv):
+                self.register_buffer(f"{name}_wt", conv.weight.flatten(1).t().contiguous())
+
+    def _sgemm(self, name: str, x: torch.Tensor) -> bool:
+        return hasattr(self, f"{name}_wt") and x.shape[0] * x.shape[2] * x.shape[3] <= SGEMM_MAX_ROWS
+
+    def _conv(self, name: str, x: torch.Tensor, relu: bool = True) -> torch.Tensor:
+        conv = getattr(self, name)
+        if self._sgemm(name, x):
+            y = _sgemm_1x1(getattr(self, f"{name}_wt"), conv.bias, x)
+            return y.relu_() if relu else y
+        return (_onednn_conv_relu if self.onednn else _eager_conv_relu)(conv, x, relu)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        conv_relu = _onednn_conv_relu if self.onednn else _eager_conv_relu
-        conv_add_relu = _onednn_conv_add_relu if self.onednn else _eager_conv_add_relu
-        idt = x if self.shortcut is None else conv_relu(self.shortcut, x, relu=False)
-        h = conv_relu(self.conv1, x)
-        h = conv_relu(self.conv2, h)
-        return conv_add_relu(self.conv3, h, idt)
+        idt = x if self.shortcut is None else self._conv("shortcut", x, relu=False)
+        h = self._conv("conv1", x)
+        h = self._conv("conv2", h)
+        if self._sgemm("conv3", h):
+            return self._conv("conv3", h, relu=False).add_(idt).relu_()
+        return (_onednn_conv_add_relu if self.onednn else _eager_conv_add_relu)(self.conv3, h, idt)
 
 
 class FusedResNet50(nn.Module):
