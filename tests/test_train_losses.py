@@ -104,3 +104,32 @@ def test_cosine_distance_loss_and_unknown_names():
         build_loss("lazy_triplet", distance="manhattan")
     with pytest.raises(ConfigError, match="unknown mining"):
         build_loss("lazy_triplet", mining="semihard")
+
+
+def test_compute_descriptors_fused_matches_eager():
+    """Descriptor extraction uses the fused inference copy on CPU; it must equal the eager model."""
+    import numpy as np
+    import torch
+
+    from orchnet.config import load_config
+    from orchnet.data.sequence import Sequence
+    from orchnet.models import build_model_from_config
+    from orchnet.train.data import frame_rng, sample_scan, to_input
+    from orchnet.train.describe import compute_descriptors
+
+    cfg = load_config("tiny").model
+    torch.manual_seed(0)
+    net = build_model_from_config(cfg)
+    rng = np.random.default_rng(0)
+    scans = [np.c_[rng.uniform(-10, 10, (600, 3)), rng.uniform(0, 1, 600)].astype(np.float32) for _ in range(5)]
+    rec = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+    seq = Sequence(root=__import__("pathlib").Path("."), poses=np.tile(np.eye(4), (5, 1, 1)),
+                   rows=np.zeros(5, np.int64), timestamps=np.arange(5.0),
+                   reader=lambda i: np.rec.fromarrays(scans[i].T, dtype=rec),
+                   scan_names=[f"{i}.bin" for i in range(5)])
+    got = compute_descriptors(net, seq, cfg, batch_size=2, progress=False)
+    net.eval()
+    with torch.no_grad():
+        x = torch.from_numpy(np.stack([to_input(sample_scan(scans[i], cfg, frame_rng(i)), cfg) for i in range(5)]))
+        want = net(x).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-5)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from orchnet.models.model import PlaceRecognitionNet
 from orchnet.settings.model import ModelConfig
 from orchnet.train.data import InputCache, frame_rng, sample_scan, to_input
 
@@ -36,6 +37,10 @@ def compute_descriptors(
             device = torch.device("cpu")
     was_training = net.training
     net.eval()
+    infer = net
+    if torch.device(device).type == "cpu" and isinstance(net, PlaceRecognitionNet):
+        # batch-norm folded, point-major matmuls: same descriptors (tested to 1e-5), ~2x faster on CPU
+        infer = net.fuse()
     n = len(seq)
     out: np.ndarray | None = None
     starts = range(0, n, batch_size)
@@ -57,7 +62,7 @@ def compute_descriptors(
                         except DataError as exc:
                             raise DataError(f"{seq.root}/{seq.scan_names[i]} (frame {i}): {exc}") from None
                 x = torch.from_numpy(np.stack(xs)).to(device)
-                d = net(x).float().cpu().numpy()
+                d = infer(x).float().cpu().numpy()
                 if out is None:
                     out = np.empty((n, d.shape[1]), dtype=np.float32)
                 out[s:s + len(d)] = d
