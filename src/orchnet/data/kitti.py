@@ -27,7 +27,14 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from orchnet.data.records import KITTI_RECORD, check_timestamps, read_column, read_poses, read_records, write_poses
+from orchnet.data.records import (
+    KITTI_RECORD,
+    check_timestamps,
+    read_frame_times,
+    read_poses,
+    read_records,
+    write_poses,
+)
 from orchnet.data.rows import find_rows
 from orchnet.data.sequence import Sequence
 from orchnet.errors import DataError
@@ -96,13 +103,7 @@ def read_kitti(
     else:
         meta["pose_frame"] = "camera"
     n = len(poses)
-    if (path / "times.txt").is_file():
-        ts = read_column(path / "times.txt", "timestamp")
-        if len(ts) != n:
-            raise DataError(f"{path / 'times.txt'}: {len(ts)} times for {n} scans: expected one time a scan")
-        check_timestamps(path / "times.txt", ts)
-    else:
-        ts = np.arange(n, dtype=np.float64) / 10.0  # KITTI's Velodyne spins at 10 Hz
+    ts = read_frame_times(path / "times.txt", n)  # KITTI's Velodyne spins at 10 Hz
     rows, rows_source = find_rows(path, poses[:, :3, 3], rows_file=rows_file, allow_pickle=allow_pickle)
     meta["rows_source"] = rows_source
     return Sequence(

@@ -23,6 +23,7 @@ from orchnet.data.records import (
     POINT_RECORD,
     check_timestamps,
     read_column,
+    read_frame_times,
     read_poses,
     read_records,
     write_poses,
@@ -65,13 +66,7 @@ def read_native(path: Path) -> Sequence:
             "expected one pose per scan"
         )
     n = len(poses)
-    if (path / "timestamps.txt").is_file():
-        ts = read_column(path / "timestamps.txt", "timestamp")
-        if len(ts) != n:
-            raise DataError(f"{path / 'timestamps.txt'}: {len(ts)} timestamps for {n} scans")
-        check_timestamps(path / "timestamps.txt", ts)
-    else:
-        ts = np.arange(n, dtype=np.float64) / 10.0
+    ts = read_frame_times(path / "timestamps.txt", n)
     if (path / "rows.txt").is_file():
         rows = read_column(path / "rows.txt", "row label", int)
         if len(rows) != n:

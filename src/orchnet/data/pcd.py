@@ -22,7 +22,13 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from orchnet.data.records import POINT_RECORD, check_timestamps, read_column, read_poses, write_poses
+from orchnet.data.records import (
+    POINT_RECORD,
+    check_timestamps,
+    read_frame_times,
+    read_poses,
+    write_poses,
+)
 from orchnet.data.rows import find_rows
 from orchnet.data.sequence import Sequence
 from orchnet.errors import DataError
@@ -118,13 +124,7 @@ def read_pcd_folder(
         raise DataError(f"{pose_path}: {len(poses)} poses for {len(files)} .pcd scans in {scan_dir}: "
                         "expected one pose a scan")
     n = len(files)
-    if (path / "timestamps.txt").is_file():
-        ts = read_column(path / "timestamps.txt", "timestamp")
-        if len(ts) != n:
-            raise DataError(f"{path / 'timestamps.txt'}: {len(ts)} timestamps for {n} scans")
-        check_timestamps(path / "timestamps.txt", ts)
-    else:
-        ts = np.arange(n, dtype=np.float64) / 10.0
+    ts = read_frame_times(path / "timestamps.txt", n)
     rows, rows_source = find_rows(path, poses[:, :3, 3], rows_file=rows_file, allow_pickle=allow_pickle)
     return Sequence(
         root=path,

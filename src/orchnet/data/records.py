@@ -100,3 +100,14 @@ def check_timestamps(path: Path | str, timestamps: np.ndarray) -> None:
             f"{path}: timestamps must increase strictly; entry {i} ({timestamps[i]:.6f}) "
             f"follows {timestamps[i - 1]:.6f}"
         )
+
+
+def read_frame_times(path: Path, n: int, rate_hz: float = 10.0) -> np.ndarray:
+    """(n,) timestamps from a one-a-line file, or n frames at `rate_hz` when the file is absent."""
+    if not path.is_file():
+        return np.arange(n, dtype=np.float64) / rate_hz
+    ts = read_column(path, "timestamp")
+    if len(ts) != n:
+        raise DataError(f"{path}: {len(ts)} timestamps for {n} scans: expected one a scan")
+    check_timestamps(path, ts)
+    return ts
