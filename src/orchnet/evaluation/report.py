@@ -61,8 +61,8 @@ def _same_queries(a: RetrievalResult, b: RetrievalResult) -> bool:
         and np.isclose(a.chance["1pct"], b.chance["1pct"])
 
 
-def markdown_table(results: Results, title: str | None = None) -> str:
-    """The paper-layout table (rows methods; recall@1 and recall@1% per backbone; a chance row) plus a detail table."""
+def markdown_table(results: Results, title: str | None = None, details: bool = True) -> str:
+    """The paper-layout table (rows methods; recall@1 and recall@1% per backbone; a chance row), plus a detail table."""
     bbs = backbones_of(results)
     lines: list[str] = []
     if title:
@@ -101,11 +101,12 @@ def markdown_table(results: Results, title: str | None = None) -> str:
     if refs:
         r0 = refs[0]
         notes.append(f"Recall in %. R@1% uses N = {r0.n_1pct} ({r0.n_frames} frames, window {r0.window}); "
-                     f"{r0.n_queries} query anchors. *chance* = expected recall of a random ranking.")
+                     f"{r0.n_queries} query anchors. *chance* = chance level, the expected recall of a random ranking.")
     if dagger:
         notes.append("† backbone-independent (hand-crafted) descriptor, repeated under each backbone.")
     lines += notes
-    lines += ["", detail_table(results)]
+    if details:
+        lines += ["", detail_table(results)]
     return "\n".join(lines).rstrip() + "\n"
 
 

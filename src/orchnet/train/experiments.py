@@ -152,33 +152,27 @@ def _pct(x: float | None) -> str:
     return "–" if x is None or not np.isfinite(x) else f"{100 * x:.1f}"
 
 
-def results_table(results: list[MethodResult], experiment: str) -> str:
-    """Markdown table in the paper's layout: rows = aggregators, columns = R@1 / R@1% per backbone (%)."""
-    backbones = [b for b in BACKBONES if any(r.backbone == b for r in results)]
-    head = "| Method | " + " | ".join(f"{NAMES[b]} R@1 | {NAMES[b]} R@1%" for b in backbones) + " |"
-    lines = [head, "|" + "---|" * (1 + 2 * len(backbones))]
-    chance = None
-    n_1pct = None
-    for agg in [a for a in AGGREGATORS if any(r.aggregator == a for r in results)]:
-        cells = []
-        for b in backbones:
-            r = next((r for r in results if r.backbone == b and r.aggregator == agg), None)
-            e = None if r is None else getattr(r, experiment)
-            cells += [_pct(None if e is None else e.recall[1]), _pct(None if e is None else e.recall_1pct)]
-            if e is not None:
-                chance, n_1pct = e.chance, e.n_1pct
-        lines.append(f"| {NAMES[agg]} | " + " | ".join(cells) + " |")
-    sc = next((r for r in results if r.aggregator == "scancontext"), None)
-    if sc is not None and getattr(sc, experiment) is not None:
-        e = getattr(sc, experiment)
-        chance, n_1pct = e.chance, e.n_1pct
-        cells = [_pct(e.recall[1]), _pct(e.recall_1pct)] + ["–"] * (2 * len(backbones) - 2)
-        lines.append("| Scan Context (training-free) | " + " | ".join(cells) + " |")
-    if chance is not None:
-        cells = [_pct(chance[1]), _pct(chance["1pct"])] * len(backbones)
-        lines.append("| *chance level* | " + " | ".join(cells) + " |")
-    note = f"\nRecall in %; recall@1% means the top {n_1pct} candidates." if n_1pct is not None else ""
-    return "\n".join(lines) + note
+def as_results(results: list[MethodResult], experiment: str) -> dict[str, dict[str, Any]]:
+    """{method: {backbone: RetrievalResult}} of one experiment, as orchnet.evaluation.report expects."""
+    from orchnet.evaluation.report import ANY_BACKBONE
+
+    out: dict[str, dict[str, Any]] = {}
+    for r in results:
+        e = getattr(r, experiment)
+        if e is None:
+            continue
+        if r.aggregator == "scancontext":
+            out.setdefault("Scan Context (training-free)", {})[ANY_BACKBONE] = e
+        else:
+            out.setdefault(NAMES[r.aggregator], {})[r.backbone] = e
+    return out
+
+
+def results_table(results: list[MethodResult], experiment: str, details: bool = False) -> str:
+    """Markdown table in the paper's layout: rows = methods, columns = R@1 / R@1% per backbone (%), chance row."""
+    from orchnet.evaluation.report import markdown_table
+
+    return markdown_table(as_results(results, experiment), details=details)
 
 
 def write_report(results: list[MethodResult], out: Path, title: str, extra: dict[str, Any] | None = None) -> dict[str, Path]:
@@ -190,7 +184,7 @@ def write_report(results: list[MethodResult], out: Path, title: str, extra: dict
             continue
         first = next(getattr(r, exp) for r in results if getattr(r, exp) is not None)
         parts += [f"## {label}", "", f"{first.n_queries} queries, {first.n_frames} frames, window {first.window}.", "",
-                  results_table(results, exp), ""]
+                  results_table(results, exp, details=True), ""]
     lines = [f"- Scan Context: evaluation {r.eval_seconds:.0f} s (no training)" if r.aggregator == "scancontext" else
              f"- {NAMES[r.backbone]} + {NAMES[r.aggregator]}: training {r.train_seconds:.0f} s"
              f" ({r.train.get('steps', 0)} steps, {r.train.get('epochs', 0)} epochs), evaluation {r.eval_seconds:.0f} s"
