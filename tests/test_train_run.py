@@ -84,7 +84,6 @@ def test_split_and_sampler_rules(toy):
     assert len(r0) == len(r1) == 3
 
 
-@pytest.mark.slow  # ~20 s on an idle 2-core machine, over a minute when shared
 def test_training_lowers_the_loss(toy, tmp_path):
     from orchnet.models import build_model_from_config
     from orchnet.train.data import StepDataset, TripletSampler, build_cache, split_anchors
@@ -131,7 +130,6 @@ def _train_cmd(dataset: Path, out: Path, cfg_file: Path, steps: int) -> list[str
             "--config", str(cfg_file), "--max-steps", str(steps), "--no-progress"]
 
 
-@pytest.mark.slow  # three CLI processes
 def test_killed_run_resumes_to_identical_weights(toy, tmp_path):
     cfg_file = tmp_path / "cfg.yaml"
     cfg_file.write_text("gt: {window: 10}\ntrain: {checkpoint_every: 2, val_every: 1, anchors_per_step: 3}\n")
