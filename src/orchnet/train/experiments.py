@@ -217,12 +217,20 @@ def plot_curves(results: list[MethodResult], path: Path) -> Path:
             e = getattr(r, exp)
             if e is None:
                 continue
-            label = NAMES[r.aggregator] if r.aggregator == "scancontext" else f"{NAMES[r.backbone]} + {NAMES[r.aggregator]}"
             n = np.arange(1, len(e.curve) + 1)
-            ax.plot(n, 100 * np.asarray(e.curve), marker=".", label=label)
+            if r.aggregator == "scancontext":
+                style = {"color": "black", "linestyle": "-", "linewidth": 2.0}
+                label = NAMES[r.aggregator]
+            else:
+                # one colour per aggregator, one line style per backbone: 11 curves stay distinguishable
+                k = AGGREGATORS.index(r.aggregator) if r.aggregator in AGGREGATORS else len(AGGREGATORS)
+                style = {"color": f"C{k}", "linestyle": "-" if r.backbone == "pointnet" else "--"}
+                label = f"{NAMES[r.backbone]} + {NAMES[r.aggregator]}"
+            ax.plot(n, 100 * np.asarray(e.curve), marker=".", label=label, **style)
             chance = e.chance_curve
         if chance is not None:
-            ax.plot(np.arange(1, len(chance) + 1), 100 * np.asarray(chance), "k--", label="chance")
+            ax.plot(np.arange(1, len(chance) + 1), 100 * np.asarray(chance), color="0.5", linestyle=":",
+                    linewidth=2.0, label="chance")
         ax.set_title(EXPERIMENTS[exp].split(" (")[0])
         ax.set_xlabel("N (candidates)")
         ax.set_ylabel("recall@N (%)")
