@@ -18,22 +18,13 @@ from typing import Any
 import numpy as np
 
 from orchnet.data.native import NativeWriter
-from orchnet.data.records import POINT_RECORD
+from orchnet.data.records import FIELD_ALIASES, POINT_RECORD
 from orchnet.errors import DataError
 
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")
 #: sensor_msgs/PointField datatype codes -> numpy kinds.
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
-#: POINT_RECORD field -> accepted PointCloud2 field names, first match wins.
-CLOUD_FIELD_ALIASES: dict[str, tuple[str, ...]] = {
-    "x": ("x",),
-    "y": ("y",),
-    "z": ("z",),
-    "intensity": ("intensity", "i", "reflectance", "reflectivity"),
-    "ring": ("ring", "channel"),
-    "time": ("time", "t", "timestamp"),
-}
 
 
 @dataclass
@@ -62,7 +53,7 @@ def cloud_to_records(msg: Any, where: str) -> np.ndarray:
     endian = ">" if msg.is_bigendian else "<"
     by_name = {f.name: f for f in msg.fields}
     names, formats, offsets, targets = [], [], [], []
-    for target, aliases in CLOUD_FIELD_ALIASES.items():
+    for target, aliases in FIELD_ALIASES.items():
         for a in aliases:
             f = by_name.get(a)
             if f is None:

@@ -23,6 +23,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from orchnet.data.records import (
+    FIELD_ALIASES,
     POINT_RECORD,
     check_timestamps,
     read_frame_times,
@@ -34,15 +35,6 @@ from orchnet.data.sequence import Sequence
 from orchnet.errors import DataError
 from orchnet.utils.io import atomic_dir
 
-#: POINT_RECORD field -> accepted PCD field names, first match wins.
-FIELD_ALIASES: dict[str, tuple[str, ...]] = {
-    "x": ("x",),
-    "y": ("y",),
-    "z": ("z",),
-    "intensity": ("intensity", "i", "reflectance", "reflectivity"),
-    "ring": ("ring", "channel"),
-    "time": ("time", "t", "timestamp"),
-}
 ENCODINGS = ("ascii", "binary", "binary_compressed")
 
 

@@ -12,6 +12,15 @@ from orchnet.errors import DataError
 POINT_RECORD = np.dtype(
     [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"), ("time", "<f4")]
 )
+#: POINT_RECORD field -> accepted field names in PCD files and PointCloud2 messages, first match wins.
+FIELD_ALIASES: dict[str, tuple[str, ...]] = {
+    "x": ("x",),
+    "y": ("y",),
+    "z": ("z",),
+    "intensity": ("intensity", "i", "reflectance", "reflectivity"),
+    "ring": ("ring", "channel"),
+    "time": ("time", "t", "timestamp"),
+}
 #: KITTI Velodyne record: x, y, z, reflectance as float32 (16 bytes a point).
 KITTI_RECORD = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
 
