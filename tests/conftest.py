@@ -16,6 +16,18 @@ def realdata() -> Path:
     return REALDATA
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Tests run two workers on two cores and use tiny tensors: one intra-op thread each avoids
+    OpenMP spin-waiting (up to 5x faster on a busy machine). Subprocesses keep torch's default."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)

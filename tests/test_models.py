@@ -10,13 +10,6 @@ from orchnet.models.aggregators import GeM, MAC, NetVLAD, ORCHNetHead, SPoC
 from orchnet.settings.model import ModelConfig
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one intra-op thread avoids OpenMP spin-waiting on a busy 2-core machine (5x faster)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 AGGS = ["mac", "spoc", "gem", "netvlad", "orchnet"]
 SMALL = dict(pointnet_mlp=[16, 32], local_dim=24, netvlad_clusters=4)

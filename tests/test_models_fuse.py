@@ -8,13 +8,6 @@ from orchnet.models import build_model
 from orchnet.models.fuse import FusedNet, FusedResNet50, fuse_for_inference, onednn_fusion_available
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one intra-op thread avoids OpenMP spin-waiting on a busy 2-core machine (5x faster)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 AGGS = ["mac", "spoc", "gem", "netvlad", "orchnet"]
 

@@ -11,13 +11,6 @@ from orchnet.models import build_model, build_model_from_config
 from orchnet.models.onnx import example_input, export_onnx
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one intra-op thread avoids OpenMP spin-waiting on a busy 2-core machine (5x faster)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _run(path, x: torch.Tensor) -> np.ndarray:
