@@ -414,3 +414,29 @@ def test_trajectory_files_round_trip(tmp_path):
     t = np.loadtxt(tmp_path / "t.tum")
     np.testing.assert_allclose(t[:, 1:3], poses[:, :2])
     np.testing.assert_allclose(2 * np.arctan2(t[:, 6], t[:, 7]), poses[:, 2], atol=1e-8)
+
+
+def test_deskewed_world_recovers_points_fired_along_the_motion():
+    """Points fired from the pose at their own time in the sweep land back on the world points they hit."""
+    from scipy.spatial.transform import Rotation
+
+    from orchnet.localize.gridmap import deskewed_world
+
+    rng = np.random.default_rng(3)
+    world = rng.uniform(-20, 20, size=(500, 3))
+    frac = rng.uniform(0, 1, size=500)
+    start = np.eye(4)
+    start[:3, :3] = Rotation.from_euler("zyx", [0.4, 0.02, -0.01]).as_matrix()
+    start[:3, 3] = [1.0, -2.0, 0.7]
+    # constant velocity and turn rate over a 3-sweep gap to the next frame (quick keeps every 3rd sweep)
+    span, vel, turn = 3.0, np.array([0.45, 0.1, 0.0]), np.array([0.0, 0.0, 0.3])
+    nxt = np.eye(4)
+    nxt[:3, :3] = start[:3, :3] @ Rotation.from_rotvec(turn).as_matrix()
+    nxt[:3, 3] = start[:3, 3] + vel
+    sensor = np.empty_like(world)
+    for k, s in enumerate(frac / span):  # the sensor frame at each point's firing time
+        rot = start[:3, :3] @ Rotation.from_rotvec(s * turn).as_matrix()
+        sensor[k] = rot.T @ (world[k] - (start[:3, 3] + s * vel))
+    np.testing.assert_allclose(deskewed_world(sensor, frac, start, nxt, span), world, atol=1e-9)
+    rigid = deskewed_world(sensor, np.zeros(0), start, None, span)  # no times: placed rigidly at the start
+    assert np.abs(rigid - world).max() > 0.1

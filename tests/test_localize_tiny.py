@@ -30,11 +30,6 @@ def tiny(tiny_orchard):
     return {"autumn": autumn, "summer": summer, "cfg": cfg, "grid": build_map(autumn, cfg), "proposer": proposer}
 
 
-@pytest.mark.xfail(
-    reason="simulator v2: the tiny map's 0.3-3 m band has returns inside the lanes, so the 1 m "
-    "closing of row_mask fills them; the tree-row definition needs revisiting",
-    strict=False,
-)
 def test_tiny_map_rows_and_lanes(tiny):
     grid, cfg = tiny["grid"], tiny["cfg"]
     ref = poses_to_se2(tiny["summer"].poses)
@@ -47,10 +42,10 @@ def test_tiny_amcl_tracks_from_known_start(tiny):
     cfg = tiny["cfg"].model_copy(update={"init": "known"})
     s = run_experiment(tiny["autumn"], tiny["summer"], cfg, tiny["proposer"], "sc", grid=tiny["grid"])["summary"]
     assert s["amcl"]["localized_share"] == 1.0
-    # scored on the true poses; the map is built from the GNSS-noisy ones, and tiny's 4.5 m/s sweeps are
-    # motion-distorted by up to 0.45 m (simulator v2), so half a metre is the scale of the map itself;
-    # in_row_share is not checked while row_mask fills the lanes (the xfail above)
+    # scored on the true poses; the map is built from the GNSS-noisy ones (deskewed), while the filter
+    # matches tiny's 4.5 m/s sweeps as they come, motion-distorted by up to 0.45 m (simulator v2)
     assert s["amcl"]["ate_rmse_m"] < 0.6
+    assert s["amcl"]["in_row_share"] < 0.02
 
 
 def test_tiny_loop_proposals_recover_from_kidnapping(tiny):

@@ -184,22 +184,52 @@ def height_above_ground(points: np.ndarray, cell: float, max_range: float) -> np
     )
 
 
-def band_points(
+def band_mask(
     points: np.ndarray, z_min: float, z_max: float, max_range: float, min_range: float = 0.5, ground_cell: float = 1.0
 ) -> np.ndarray:
-    """Points (M, >=3) sensor frame -> (m, 3) of those in the height band and within the range ring.
+    """(M,) bool: the sensor-frame points (M, >=3) in the height band and within the range ring.
 
     With ground_cell > 0 the band [z_min, z_max] is height above the local ground (see
     `height_above_ground`); with 0 it is the sensor-frame z.
     """
     pts = np.asarray(points)[:, :3]
     r2 = pts[:, 0] ** 2 + pts[:, 1] ** 2
-    ring = (r2 <= max_range**2) & (r2 >= min_range**2)
-    pts = pts[ring]
-    if len(pts) == 0:
-        return pts
-    h = height_above_ground(pts, ground_cell, max_range) if ground_cell > 0 else pts[:, 2]
-    return pts[(h >= z_min) & (h <= z_max)]
+    mask = (r2 <= max_range**2) & (r2 >= min_range**2)
+    if not mask.any():
+        return mask
+    ring = pts[mask]
+    h = height_above_ground(ring, ground_cell, max_range) if ground_cell > 0 else ring[:, 2]
+    mask[mask] = (h >= z_min) & (h <= z_max)
+    return mask
+
+
+def band_points(
+    points: np.ndarray, z_min: float, z_max: float, max_range: float, min_range: float = 0.5, ground_cell: float = 1.0
+) -> np.ndarray:
+    """Points (M, >=3) sensor frame -> (m, 3) of those in the height band and within the range ring (`band_mask`)."""
+    pts = np.asarray(points)[:, :3]
+    return pts[band_mask(pts, z_min, z_max, max_range, min_range, ground_cell)]
+
+
+def deskewed_world(
+    points: np.ndarray, fraction: np.ndarray, pose: np.ndarray, next_pose: np.ndarray | None, span: float
+) -> np.ndarray:
+    """Sensor-frame points (M, 3) fired at `fraction` (M,) of the sweep -> world points (M, 3).
+
+    A spinning LiDAR reports each point in the sensor frame at its own firing time. The pose of a
+    point fired at fraction s of the sweep is interpolated between `pose` (sweep start) and
+    `next_pose` (the next frame's pose, `span` sweeps later): translation linearly, rotation along
+    the geodesic. Without a next pose (or times) the sweep is placed rigidly at `pose`.
+    """
+    pts = np.asarray(points, dtype=np.float64)[:, :3]
+    if next_pose is None or len(fraction) != len(pts) or span <= 0:
+        return pts @ pose[:3, :3].T + pose[:3, 3]
+    from scipy.spatial.transform import Rotation
+
+    s = np.asarray(fraction, dtype=np.float64) / span
+    rel = Rotation.from_matrix(pose[:3, :3].T @ next_pose[:3, :3]).as_rotvec()
+    rot = Rotation.from_matrix(pose[:3, :3]) * Rotation.from_rotvec(s[:, None] * rel[None, :])
+    return rot.apply(pts) + pose[:3, 3] + s[:, None] * (next_pose[:3, 3] - pose[:3, 3])
 
 
 def scan_band(points: np.ndarray, cfg: LocalizeConfig) -> np.ndarray:
@@ -215,6 +245,8 @@ def build_map(seq: ScanSequence, cfg: LocalizeConfig, progress: bool = False) ->
     Occupied: cells with at least `map_min_hits` points. Free: other cells within `free_radius_m`
     of the mapping path (where a robot can plausibly be; a global start samples there). Unknown: the rest.
     """
+    from orchnet.data.records import to_xyzi
+    from orchnet.localize.odometry import sweep_times
     from orchnet.utils.progress import track
 
     if len(seq) == 0:
@@ -229,12 +261,23 @@ def build_map(seq: ScanSequence, cfg: LocalizeConfig, progress: bool = False) ->
         raise DataError(f"{seq.root}: map would have {h}x{w} cells at {res} m; raise localize.map_resolution")
     counts = np.zeros(h * w, dtype=np.int32)
     frames = range(0, len(seq), cfg.map_frame_stride)
+    period = 1.0 / float(seq.meta.get("scan_rate_hz", 10.0) or 10.0)
     for f in track(frames, "building map", total=len(frames), enabled=progress):
-        pts = scan_band(seq.scan(f), cfg)
-        if len(pts) == 0:
+        fields = seq.scan_fields(f)
+        xyz = to_xyzi(fields)[:, :3]
+        keep = band_mask(
+            xyz, cfg.band_z_min, cfg.band_z_max, cfg.laser_max_range, cfg.laser_min_range, cfg.ground_cell_m
+        )
+        if not keep.any():
             continue
-        pose = seq.poses[f]
-        world = pts @ pose[:3, :3].T + pose[:3, 3]
+        frac, nxt, span = np.zeros(0), None, 0.0
+        if cfg.map_deskew and f + 1 < len(seq):
+            frac = sweep_times(fields, period)
+            span = float(seq.timestamps[f + 1] - seq.timestamps[f]) / period
+            # only across a normal gap (a sequence cut or a dropped stretch would smear the sweep)
+            nxt = seq.poses[f + 1] if 0.5 <= span <= 10.0 and len(frac) else None
+            frac = frac[keep] if len(frac) else frac
+        world = deskewed_world(xyz[keep], frac, seq.poses[f], nxt, span)
         j = np.floor((world[:, 0] - ox) / res).astype(np.int64)
         i = np.floor((world[:, 1] - oy) / res).astype(np.int64)
         ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)

@@ -63,6 +63,11 @@ class LocalizeConfig(Section):
     )
     map_min_hits: int = Field(2, ge=1, description="points a cell needs to be occupied")
     map_frame_stride: int = Field(1, ge=1, description="use every k-th frame of the mapping run")
+    map_deskew: bool = Field(
+        True,
+        description="place each map point by the pose at its firing time (interpolated to the next frame) "
+        "where the scans carry point times",
+    )
     row_fill_m: float = Field(
         1.0, ge=0, description="closing radius that joins a row's trees into one 'tree row' region"
     )
