@@ -8,6 +8,10 @@ what the command prints today.
     python scripts/docs_tables.py            # rewrite the blocks
     python scripts/docs_tables.py --check    # exit 1 naming the blocks that are out of date
     python scripts/docs_tables.py --only scancontext-tiny
+    python scripts/docs_tables.py --bench runs/bench-quick   # README's bench tables from that bench's output
+
+The bench block is not rerun here (the full quick bench takes an hour or more): `--bench DIR`
+copies the tables of `DIR/report.md`, written by `orchnet bench --out DIR`, into the README.
 """
 
 from __future__ import annotations
@@ -112,6 +116,29 @@ def demo_tiny(work: Path) -> str:
     )
 
 
+def bench_block(bench_dir: Path) -> str:
+    """The tables of `orchnet bench`'s report.md in BENCH_DIR, with the run's command, size and cost."""
+    data = json.loads((bench_dir / "bench.json").read_text())
+    report = (bench_dir / "report.md").read_text()
+    lines = [line for line in report.strip().splitlines() if not line.startswith("# ")]
+    lines = [("###" + line[2:]) if line.startswith("## ") else line for line in lines]
+    runs = data["runs"]
+    trained = [r for r in runs if r.get("backbone") != "none"]
+    seconds = sum(float(r.get("train_seconds", 0.0) or 0.0) for r in trained)
+    settings = data["settings"]
+    return "\n".join(
+        [
+            f"Training seeds {settings['training_seeds']}, one shared anchor split (seed {settings['split_seed']}); "
+            f"{len(trained)} trained runs, {seconds / 60:.0f} min of training in all "
+            f"(`{bench_dir.name}/bench.json`).",
+            "",
+            "\n".join(lines).strip(),
+            "",
+            f"(`{bench_dir.name}/report.md`, copied by `python scripts/docs_tables.py --bench {bench_dir}`.)",
+        ]
+    )
+
+
 BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "scancontext-tiny": ("docs/evaluation.md", scancontext_tiny),
     "demo-tiny": ("docs/training.md", demo_tiny),
@@ -132,8 +159,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="only report stale blocks (exit 1 if any)")
     ap.add_argument("--only", action="append", choices=sorted(BLOCKS), help="regenerate this block only")
+    ap.add_argument("--bench", type=Path, help="copy this `orchnet bench --out` folder's tables into the README")
     args = ap.parse_args()
     stale = []
+    if args.bench is not None:
+        readme = REPO / "README.md"
+        text = readme.read_text()
+        new = replace_block(text, "bench-quick", bench_block(args.bench))
+        if new != text:
+            readme.write_text(new)
+            print("updated: README.md: bench-quick")
+        return
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.only or BLOCKS:
             doc, make = BLOCKS[name]
