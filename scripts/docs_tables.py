@@ -119,7 +119,7 @@ def demo_tiny(work: Path) -> str:
 def bench_block(bench_dir: Path) -> str:
     """The tables of `orchnet bench`'s report.md in BENCH_DIR, with the run's command, size and cost."""
     data = json.loads((bench_dir / "bench.json").read_text())
-    report = (bench_dir / "report.md").read_text()
+    report = (bench_dir / "report.md").read_text().split("\n## Timing")[0]  # per-run timing and settings stay there
     lines = [line for line in report.strip().splitlines() if not line.startswith("# ")]
     lines = [("###" + line[2:]) if line.startswith("## ") else line for line in lines]
     runs = data["runs"]
