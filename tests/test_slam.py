@@ -70,7 +70,7 @@ def test_pose_graph_closes_synthetic_loops_and_gates_a_wrong_one():
     ref = _loop_path(2)
     n = len(ref)
     odom = simulated_odometry_se3(ref, LocalizeConfig(sim_odom_yaw_drift=0.006), np.random.default_rng(1))
-    g = PoseGraph(SlamConfig(gate_m=3.0, gate_per_m=0.05), odom)
+    g = PoseGraph(SlamConfig(odometry="sim", gate_m=3.0, gate_per_m=0.05), odom)  # the sigmas of this odometry
     wrong = None
     for k in range(n):
         g.add_node()
@@ -185,3 +185,22 @@ def test_cli_slam_errors(tiny_orchard, tiny_model, tmp_path):
         ]
     )
     assert code == 2 and (tmp_path / "full" / "keep.txt").read_text() == "mine"
+
+
+def test_odometry_sigmas_follow_the_odometry_source():
+    """Each odometry gets its own edge covariance: floor + growth per metre of the edge (settings.slam)."""
+    from orchnet.settings.slam import SlamConfig
+    from orchnet.slam.posegraph import odometry_sigmas
+
+    rel = _yaw_pose(0.3, 0.4, 0.1)  # a 0.5 m edge
+    cfg = SlamConfig()
+    for kind, (xy, xy_m, yaw, yaw_m) in {
+        "kiss": (cfg.kiss_sigma_xy_m, cfg.kiss_sigma_xy_per_m, cfg.kiss_sigma_yaw_rad, cfg.kiss_sigma_yaw_per_m),
+        "sim": (cfg.odom_sigma_xy_m, cfg.odom_sigma_xy_per_m, cfg.odom_sigma_yaw_rad, cfg.odom_sigma_yaw_per_m),
+    }.items():
+        s = odometry_sigmas(rel, cfg, kind)
+        np.testing.assert_allclose(s[[3, 4]], xy + 0.5 * xy_m)
+        np.testing.assert_allclose(s[2], yaw + 0.5 * yaw_m)
+        np.testing.assert_allclose(s[[0, 1, 5]], [cfg.odom_sigma_rp_rad, cfg.odom_sigma_rp_rad, cfg.odom_sigma_z_m])
+    np.testing.assert_allclose(odometry_sigmas(rel, SlamConfig(odometry="sim")), odometry_sigmas(rel, cfg, "sim"))
+    assert np.all(odometry_sigmas(rel, cfg, "kiss")[2:5] < odometry_sigmas(rel, cfg, "sim")[2:5])

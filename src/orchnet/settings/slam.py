@@ -22,13 +22,27 @@ class SlamConfig(Section):
     kiss_voxel_size: float = Field(1.0, gt=0, description="metres (docs/localize.md#odometry)")
     kiss_max_iterations: int = Field(50, ge=1, description="kiss-icp: ICP iterations per sweep")
     kiss_deskew: bool = Field(True, description="kiss-icp: correct the motion within a sweep from the points' times")
-    # odometry edge covariance: sigma = floor + per-metre growth over the edge's length (both odometries)
-    odom_sigma_xy_m: float = Field(0.005, gt=0, description="metres, floor of each horizontal axis")
-    odom_sigma_xy_per_m: float = Field(0.02, ge=0, description="metres of std per metre travelled")
+    # odometry edge covariance: sigma = floor + per-metre growth over the edge's length. The odom_* values
+    # describe the simulated odometry (its noise model: localize.sim_odom_*); kiss-icp has its own (kiss_sigma_*),
+    # ten times tighter, from its measured drift (docs/localize.md#slam)
+    odom_sigma_xy_m: float = Field(0.005, gt=0, description="simulated odometry: metres, floor of each horizontal axis")
+    odom_sigma_xy_per_m: float = Field(
+        0.02, ge=0, description="simulated odometry: metres of horizontal std per metre travelled"
+    )
     odom_sigma_z_m: float = Field(0.02, gt=0, description="odometry edges: std of the vertical translation, metres")
-    odom_sigma_rp_rad: float = Field(0.002, gt=0, description="roll, pitch")
-    odom_sigma_yaw_rad: float = Field(0.005, gt=0, description="floor of the yaw std per edge")
-    odom_sigma_yaw_per_m: float = Field(0.003, ge=0, description="radians of yaw std per metre travelled")
+    odom_sigma_rp_rad: float = Field(0.002, gt=0, description="odometry edges: std of roll and pitch, radians")
+    odom_sigma_yaw_rad: float = Field(0.005, gt=0, description="simulated odometry: floor of the yaw std per edge")
+    odom_sigma_yaw_per_m: float = Field(
+        0.003, ge=0, description="simulated odometry: radians of yaw std per metre travelled"
+    )
+    kiss_sigma_xy_m: float = Field(0.001, gt=0, description="kiss-icp odometry: metres, floor of each horizontal axis")
+    kiss_sigma_xy_per_m: float = Field(
+        0.003, ge=0, description="kiss-icp odometry: metres of horizontal std per metre travelled"
+    )
+    kiss_sigma_yaw_rad: float = Field(0.0005, gt=0, description="kiss-icp odometry: floor of the yaw std per edge")
+    kiss_sigma_yaw_per_m: float = Field(
+        0.0005, ge=0, description="kiss-icp odometry: radians of yaw std per metre travelled"
+    )
     # loop detector
     top_k: int = Field(5, ge=1, description="candidates verified per frame")
     window: int | None = Field(None, ge=0, description="frames; None: the checkpoint's gt.window")

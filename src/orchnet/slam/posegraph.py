@@ -39,11 +39,28 @@ def _gtsam():
     return require("gtsam", "the SLAM pose graph")
 
 
-def odometry_sigmas(rel: np.ndarray, cfg: SlamConfig) -> np.ndarray:
-    """(6,) std of one odometry edge in gtsam's Pose3 tangent order (roll, pitch, yaw, x, y, z)."""
+def odometry_sigmas(rel: np.ndarray, cfg: SlamConfig, kind: str | None = None) -> np.ndarray:
+    """(6,) std of one odometry edge in gtsam's Pose3 tangent order (roll, pitch, yaw, x, y, z).
+
+    `kind` ("kiss" or "sim", default cfg.odometry) picks the horizontal and yaw sigmas of that odometry:
+    kiss_sigma_* for kiss-icp, odom_sigma_* for the simulated odometry.
+    """
     d = float(np.linalg.norm(rel[:3, 3]))
-    sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * d
-    syaw = cfg.odom_sigma_yaw_rad + cfg.odom_sigma_yaw_per_m * d
+    if (kind or cfg.odometry) == "kiss":
+        xy, xy_m, yaw, yaw_m = (
+            cfg.kiss_sigma_xy_m,
+            cfg.kiss_sigma_xy_per_m,
+            cfg.kiss_sigma_yaw_rad,
+            cfg.kiss_sigma_yaw_per_m,
+        )
+    else:
+        xy, xy_m, yaw, yaw_m = (
+            cfg.odom_sigma_xy_m,
+            cfg.odom_sigma_xy_per_m,
+            cfg.odom_sigma_yaw_rad,
+            cfg.odom_sigma_yaw_per_m,
+        )
+    sxy, syaw = xy + xy_m * d, yaw + yaw_m * d
     return np.array([cfg.odom_sigma_rp_rad, cfg.odom_sigma_rp_rad, syaw, sxy, sxy, cfg.odom_sigma_z_m])
 
 
@@ -65,6 +82,8 @@ class PoseGraph:
         self.graph = gtsam.NonlinearFactorGraph()
         self.initial = gtsam.Values()
         params = gtsam.ISAM2Params()
+        # QR: tight odometry edges beside loose loop edges make Cholesky report near-indeterminate systems
+        params.setFactorization("QR")
         self.isam = gtsam.ISAM2(params)
         self._pending = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
