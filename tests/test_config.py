@@ -34,3 +34,15 @@ def test_bad_value_and_preset(tmp_path):
     f.write_text("train: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config("tiny", file=f)
+
+
+def test_shipped_configs_load_by_name_and_the_cap_variant_only_drops_the_early_stop():
+    from orchnet.config import SHIPPED_CONFIGS, load_config
+
+    names = sorted(p.stem for p in SHIPPED_CONFIGS.glob("*.yaml"))
+    assert {"bench-cpu", "bench-cpu-cap"} <= set(names)
+    cfgs = {n: load_config("quick", file=n) for n in names}  # every shipped config is valid
+    base, cap = cfgs["bench-cpu"], cfgs["bench-cpu-cap"]
+    assert base.train.patience == 3 and cap.train.patience is None
+    assert cap.train.model_copy(update={"patience": 3}) == base.train
+    assert cap.model == base.model and cap.sim == base.sim and cap.gt == base.gt
