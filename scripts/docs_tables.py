@@ -116,7 +116,7 @@ def demo_tiny(work: Path) -> str:
     )
 
 
-def bench_block(bench_dir: Path) -> str:
+def bench_block(bench_dir: Path, block: str = "bench-quick") -> str:
     """The tables of `orchnet bench`'s report.md in BENCH_DIR, with the run's command, size and cost."""
     data = json.loads((bench_dir / "bench.json").read_text())
     report = (bench_dir / "report.md").read_text().split("\n## Timing")[0]  # per-run timing and settings stay there
@@ -134,7 +134,9 @@ def bench_block(bench_dir: Path) -> str:
             "",
             "\n".join(lines).strip(),
             "",
-            f"(`{bench_dir.name}/report.md`, copied by `python scripts/docs_tables.py --bench {bench_dir}`.)",
+            f"(`{bench_dir.name}/report.md`, copied by `python scripts/docs_tables.py --bench {bench_dir}"
+            + ("" if block == "bench-quick" else f" --block {block}")
+            + "`.)",
         ]
     )
 
@@ -160,15 +162,16 @@ def main() -> None:
     ap.add_argument("--check", action="store_true", help="only report stale blocks (exit 1 if any)")
     ap.add_argument("--only", action="append", choices=sorted(BLOCKS), help="regenerate this block only")
     ap.add_argument("--bench", type=Path, help="copy this `orchnet bench --out` folder's tables into the README")
+    ap.add_argument("--block", default="bench-quick", help="README block that --bench rewrites (default bench-quick)")
     args = ap.parse_args()
     stale = []
     if args.bench is not None:
         readme = REPO / "README.md"
         text = readme.read_text()
-        new = replace_block(text, "bench-quick", bench_block(args.bench))
+        new = replace_block(text, args.block, bench_block(args.bench, args.block))
         if new != text:
             readme.write_text(new)
-            print("updated: README.md: bench-quick")
+            print(f"updated: README.md: {args.block}")
         return
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.only or BLOCKS:
