@@ -16,6 +16,7 @@ from orchnet.errors import DataError
 if TYPE_CHECKING:
     from orchnet.data.sequence import ScanSequence
     from orchnet.settings.localize import LocalizeConfig
+    from orchnet.settings.slam import SlamConfig
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
@@ -81,12 +82,12 @@ def simulated_odometry(reference: np.ndarray, cfg: LocalizeConfig, rng: np.rando
     return out
 
 
-def kiss_odometry(seq: ScanSequence, cfg: LocalizeConfig, progress: bool = False) -> np.ndarray:
+def kiss_odometry(seq: ScanSequence, cfg: LocalizeConfig | SlamConfig, progress: bool = False) -> np.ndarray:
     """LiDAR odometry with kiss-icp: (N, 4, 4) poses of seq's frames in the first sweep's frame.
 
     kiss-icp is fed every sweep of the recording (`all_sweeps`), not only seq's frames: on
     decimated frames its constant-velocity guess fails in the headland turns (docs/localize.md).
-    Settings from cfg (kiss_*).
+    Settings from cfg's kiss_* fields (the localize or the slam section).
     """
     full, idx = all_sweeps(seq)
     poses = run_kiss(

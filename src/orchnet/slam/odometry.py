@@ -27,7 +27,7 @@ class FrontEnd:
 def front_end(path: str | Path, cfg: SlamConfig, max_frames: int | None = None, progress: bool = False) -> FrontEnd:
     """Load a dataset and run the odometry `cfg.odometry` ("kiss": kiss-icp on every sweep; "sim": drifting truth)."""
     from orchnet.data import load_sequence
-    from orchnet.localize.odometry import all_sweeps, reference_poses, run_kiss, simulated_odometry_se3
+    from orchnet.localize.odometry import all_sweeps, kiss_odometry, reference_poses, simulated_odometry_se3
     from orchnet.settings.localize import LocalizeConfig
 
     path = Path(path)
@@ -36,22 +36,11 @@ def front_end(path: str | Path, cfg: SlamConfig, max_frames: int | None = None, 
         place = place.subset(np.arange(min(max_frames, len(place))))
     if len(place) < 3:
         raise DataError(f"{path}: {len(place)} frames: SLAM needs at least 3")
-    full, idx = all_sweeps(place)
+    _, idx = all_sweeps(place)
     ref = reference_poses(place)
     if cfg.odometry == "kiss":
-        stop = int(idx[-1]) + 1
-        poses = run_kiss(
-            full,
-            max_range=cfg.kiss_max_range,
-            min_range=cfg.kiss_min_range,
-            voxel_size=cfg.kiss_voxel_size,
-            max_iterations=cfg.kiss_max_iterations,
-            deskew=cfg.kiss_deskew,
-            stop=stop,
-            progress=progress,
-        )
-        odom = poses[idx]
-        n_sweeps = stop
+        odom = kiss_odometry(place, cfg, progress=progress)
+        n_sweeps = int(idx[-1]) + 1
     else:
         lcfg = LocalizeConfig()
         odom = simulated_odometry_se3(ref, lcfg, np.random.default_rng([cfg.seed, 11]))
