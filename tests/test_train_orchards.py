@@ -126,6 +126,15 @@ def test_train_on_two_datasets_through_the_cli(toys, tmp_path):
     proc = orchnet("train", "--resume", run, "--max-steps", "4", "--no-progress")
     assert proc.returncode == 0, proc.stderr
     assert torch.load(run / "last.pt", weights_only=True)["step"] == 4
+    # `eval --anchors test` on either training dataset queries that dataset's own held-out anchors (the second
+    # one was refused before: only the first dataset's split was looked up)
+    for k, toy in enumerate(toys):
+        proc = orchnet("eval", "--checkpoint", run, "--dataset", toy, "--anchors", "test", "--window", "10", "--json")
+        assert proc.returncode == 0, proc.stderr
+        res = json.loads(proc.stdout)
+        n_test = len(meta["splits"][k]["test"])
+        assert res["meta"]["queries"] == "test anchors" and res["meta"]["dataset"] == str(toy)
+        assert res["n_queries"] == n_test - res["meta"].get("test_anchors_not_anchors", 0) > 0
 
 
 def test_orchards_records_seeds_and_layouts(tmp_path):

@@ -12,6 +12,20 @@ import typer
 from orchnet.commands.gt_options import protocol_option, r_th_option, warmup_option, window_option
 
 
+def _held_out_test(meta: dict, dataset: Path) -> tuple[Any, bool]:
+    """(test anchors, whether the run trained on `dataset`): a run over several datasets keeps one split per
+    dataset (meta "datasets" / "splits"); a single-dataset run keeps "dataset" / "split"."""
+    import numpy as np
+
+    target = str(Path(dataset).resolve())
+    names = meta.get("datasets") or ([meta["dataset"]] if meta.get("dataset") else [])
+    splits = meta.get("splits") or [meta.get("split", {})]
+    for name, split in zip(names, splits):
+        if name == target:
+            return np.asarray((split or {}).get("test", []), dtype=np.int64), True
+    return np.zeros(0, dtype=np.int64), False
+
+
 def _gt(seq: Any, dataset: Path, preset: Optional[str], r_th, window, warmup, protocol: str = "orchnet"):
     """(gt, config, GtSettings) of a dataset under the ground-truth flags."""
     from orchnet.commands.gt_options import ground_truth
@@ -186,8 +200,7 @@ def register(app: typer.Typer) -> None:
         if batch_size is not None:
             cfg.train.eval_batch_size = batch_size
         meta = state.get("meta", {})
-        test = np.asarray(meta.get("split", {}).get("test", []), dtype=np.int64)
-        same_data = meta.get("dataset") == str(Path(dataset).resolve())
+        test, same_data = _held_out_test(meta, dataset)
         if anchors == "test" and (not same_data or len(test) == 0):
             raise ConfigError(
                 f"--anchors test: {state['path']} has no held-out test anchors for {dataset} "
