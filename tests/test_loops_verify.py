@@ -1,4 +1,5 @@
-"""Verifier speed-ups keep its results: ground removal, early rejection after the coarse stage, register_many."""
+"""Verifier speed-ups keep its results: ground removal, early rejection after the coarse stage, register_many,
+the looser GICP convergence steps."""
 
 from __future__ import annotations
 
@@ -62,3 +63,52 @@ def test_reject_below_is_checked():
     with pytest.raises(ConfigError, match="reject_below"):
         Verifier(reject_below=1.5)
     assert Verifier(**Verifier(reject_below=0.3).params()).reject_below == 0.3
+
+
+def _pairs(scans, q: int, n_near: int = 6, n_far: int = 4) -> list[int]:
+    """Frames near query q (likely accepted) and spread over the rest of the run (near the threshold or hopeless)."""
+    gap = np.linalg.norm(scans.positions - scans.positions[q], axis=1)
+    order = np.argsort(gap)
+    return [int(j) for j in np.r_[order[1 : 1 + n_near], order[len(order) // 4 :: len(order) // (n_far + 1)][:n_far]]]
+
+
+def test_looser_convergence_keeps_the_accepted_set_and_fitness(scans):
+    from orchnet.loops.verify import Verifier
+
+    new = Verifier(threshold=0.6)
+    assert (new.convergence_deg, new.convergence_m) == (0.5, 0.01)
+    # small_gicp's own defaults: the path before this change
+    old = Verifier(threshold=0.6, convergence_deg=0.1, convergence_m=0.001)
+    # A fitness is a share of the query's points. Stopping once a step is below 1 cm and 0.5 degrees moves
+    # the pose by centimetres, which moves a few points across the inlier radius: on the quick run at most
+    # 0.014 over 2,697 pairs; the tiny preset's scans hold ~800 voxels, so one point is 0.0013 and the
+    # tolerance is 0.04 (30 points). Decisions must agree for every pair outside that band round the threshold.
+    tol = 0.04
+    fits = []
+    for q in (40, 75):
+        picks = _pairs(scans, q)
+        prep = {j: new.prepare(scans.scan(j)) for j in [q, *picks]}
+        a, b = (
+            new.register_many(prep[q], [prep[j] for j in picks]),
+            old.register_many(prep[q], [prep[j] for j in picks]),
+        )
+        for va, vb in zip(a, b):
+            far = abs(vb.fitness - old.threshold) > tol
+            fits.append((va.fitness, vb.fitness, vb.accepted and far, not vb.accepted and far))
+            if far:
+                assert va.accepted == vb.accepted, (va.fitness, vb.fitness)
+            if vb.accepted and va.accepted:  # the registered pose moves by less than the verification voxel
+                assert np.linalg.norm(va.relative_pose[:3, 3] - vb.relative_pose[:3, 3]) < new.voxel / 2
+    fits = np.array(fits)
+    assert fits[:, 2].sum() >= 4 and fits[:, 3].sum() >= 4  # decided both ways, outside the band
+    np.testing.assert_allclose(fits[:, 0], fits[:, 1], atol=tol)
+
+
+def test_convergence_is_checked():
+    from orchnet.errors import ConfigError
+    from orchnet.loops.verify import Verifier
+
+    with pytest.raises(ConfigError, match="convergence_deg"):
+        Verifier(convergence_m=0.0)
+    v = Verifier(**Verifier(convergence_deg=0.2, convergence_m=0.005).params())
+    assert (v.convergence_deg, v.convergence_m) == (0.2, 0.005)

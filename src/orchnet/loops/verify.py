@@ -21,6 +21,14 @@ aliasing decisions change, while those pairs skip the fine stage. At 0.6 a quart
 skip it, but a summer pair ended at 0.765, inside that margin. The fine stage can raise a fitness a
 lot (by 0.43 in the sample), so this is a measured rule, not a bound: `reject_below=0` turns it off
 (re-ranking studies that rank the rejected candidates too).
+
+Convergence (`convergence_deg`, `convergence_m`): a GICP stage stops once an update turns by less than
+0.5 degrees and moves by less than 1 cm (small_gicp's defaults, 0.1 degrees and 1 mm, are the previous
+path). Along an orchard row the alignment is nearly degenerate, so with the tighter steps half of the
+top-5 pairs ran to the iteration limit while creeping along the row by millimetres. On 160 real quick
+pairs (autumn and summer, all accepted ones included) the looser steps cut the GICP iterations by 40 %
+(1.6x less registration time), changed no decision and moved the fitness by at most 0.014 and an
+accepted pose by at most 0.1 m.
 """
 
 from __future__ import annotations
@@ -103,6 +111,8 @@ class Verifier:
         coarse_iterations: int = 30,
         fine_iterations: int = 20,
         reject_below: float = 0.5,
+        convergence_deg: float = 0.5,
+        convergence_m: float = 0.01,
     ) -> None:
         if voxel <= 0 or max_range <= 0 or inlier_radius <= 0 or coarse_voxel <= 0:
             raise ConfigError(
@@ -113,6 +123,11 @@ class Verifier:
             raise ConfigError(f"Verifier: threshold={threshold}: expected a fitness in [0, 1]")
         if not 0.0 <= reject_below <= 1.0:
             raise ConfigError(f"Verifier: reject_below={reject_below}: expected a fitness in [0, 1] (0: off)")
+        if not (convergence_deg > 0 and convergence_m > 0):
+            raise ConfigError(
+                f"Verifier: convergence_deg={convergence_deg}, convergence_m={convergence_m}: expected a positive "
+                "rotation (degrees) and translation (metres) step below which GICP stops"
+            )
         if yaw_seeds < 0:
             raise ConfigError(f"Verifier: yaw_seeds={yaw_seeds}: expected >= 0 extra seeds")
         if registration not in ("ICP", "PLANE_ICP", "GICP"):
@@ -128,6 +143,7 @@ class Verifier:
         self.ground_height, self.ground_cell = float(ground_height), float(ground_cell)
         self.coarse_iterations, self.fine_iterations = int(coarse_iterations), int(fine_iterations)
         self.reject_below = float(reject_below)
+        self.convergence_deg, self.convergence_m = float(convergence_deg), float(convergence_m)
         self.sc = ScanContext(rings=rings, sectors=sectors, max_radius=self.max_range, candidates=1)
         _small_gicp()
 
@@ -152,6 +168,8 @@ class Verifier:
             "coarse_iterations": self.coarse_iterations,
             "fine_iterations": self.fine_iterations,
             "reject_below": self.reject_below,
+            "convergence_deg": self.convergence_deg,
+            "convergence_m": self.convergence_m,
         }
 
     # ---- per scan ---------------------------------------------------------------------------
@@ -228,6 +246,8 @@ class Verifier:
                 max_correspondence_distance=corr,
                 num_threads=self.num_threads,
                 max_iterations=iters,
+                rotation_epsilon=np.deg2rad(self.convergence_deg),
+                translation_epsilon=self.convergence_m,
             )
             .T_target_source
         )
