@@ -146,6 +146,89 @@ def register(args: argparse.Namespace) -> None:
     print(f"wrote {args.dump}: {len(frames)} queries, {n_reg} registrations in {t_reg:.0f} s", file=sys.stderr)
 
 
+#: the seed of an odometry proposal in `near` dumps: the true relative pose moved by this much (x, y metres,
+#: yaw radians), about the error an odometry prediction is allowed before the proposal is refused
+NEAR_SEED_ERROR = (0.5, 0.5, np.deg2rad(2.0))
+
+
+def near(args: argparse.Namespace) -> None:
+    """Register every query frame against the database frames near its true position (odometry proposals).
+
+    The detector proposes, once a loop gave it the map-to-odometry offset, the database frame
+    nearest the query's predicted position and registers it from the predicted relative pose.
+    That depends on the online state, so the replay looks the registration up here: for each
+    query, the database frames (outside the window) within --near-m of its true position, every
+    --stride-th of them, each registered (coarse + fine) from the true relative pose moved by
+    NEAR_SEED_ERROR (a prediction that is not exact).
+    """
+    from orchnet.data import load_sequence
+    from orchnet.groundtruth import dataset_gt_settings
+    from orchnet.loops.aliasing import register_from
+    from orchnet.loops.verify import Verifier, yaw_matrix
+
+    seq = load_sequence(args.dataset)
+    db = load_sequence(args.map) if args.map else seq
+    gts = dataset_gt_settings(seq.meta) or {"window": 200}
+    window = 0 if args.map else int(gts["window"])
+    stop = len(seq) if args.stop is None else min(args.stop, len(seq))
+    frames = np.arange(max(args.start, 0), stop)
+    ver = Verifier(**args.verifier)
+    err = yaw_matrix(NEAR_SEED_ERROR[2])
+    err[:2, 3] = NEAR_SEED_ERROR[:2]
+    db_xy = db.poses[:, :2, 3]
+    rows_idx, rows_fit, rows_pose = [], [], []
+    cache: dict[int, object] = {}
+    t0 = time.perf_counter()
+    n_reg = 0
+    for r, j in enumerate(frames):
+        end = len(db) if args.map else max(0, int(j) - window)
+        d = np.linalg.norm(db_xy[:end] - seq.poses[j, :2, 3], axis=1)
+        cand = np.flatnonzero(d <= args.near_m)[:: args.stride]
+        q = ver.prepare(seq.scan(int(j)))
+        idx, fit, pose = [], [], []
+        for m in cand:
+            if int(m) not in cache:
+                cache[int(m)] = ver.prepare(db.scan(int(m)))
+            seed = np.linalg.inv(db.poses[m]) @ seq.poses[j] @ err
+            f, t = register_from(ver, q, cache[int(m)], seed, coarse=True)
+            idx.append(int(m))
+            fit.append(f)
+            pose.append(t)
+            n_reg += 1
+        rows_idx.append(idx)
+        rows_fit.append(fit)
+        rows_pose.append(pose)
+        if len(cache) > 3000:
+            for key in list(cache)[:1000]:
+                del cache[key]
+        if r % 50 == 0:
+            print(
+                f"  {r}/{len(frames)} queries, {n_reg} registrations, {time.perf_counter() - t0:.0f} s", file=sys.stderr
+            )
+    width = max([len(i) for i in rows_idx] + [1])
+    near_idx = np.full((len(frames), width), -1, dtype=np.int64)
+    near_fit = np.full((len(frames), width), -1.0)
+    near_pose = np.zeros((len(frames), width, 4, 4))
+    for r in range(len(frames)):
+        n = len(rows_idx[r])
+        if n:
+            near_idx[r, :n], near_fit[r, :n], near_pose[r, :n] = rows_idx[r], rows_fit[r], rows_pose[r]
+    info = {
+        "dataset": str(args.dataset),
+        "map": None if args.map is None else str(args.map),
+        "near_m": args.near_m,
+        "stride": args.stride,
+        "seed_error": list(NEAR_SEED_ERROR),
+        "verifier": ver.params(),
+        "registrations": n_reg,
+        "seconds": time.perf_counter() - t0,
+    }
+    np.savez(args.dump, frames=frames, near_idx=near_idx, near_fit=near_fit, near_pose=near_pose, info=json.dumps(info))
+    print(
+        f"wrote {args.dump}: {len(frames)} queries, {n_reg} registrations in {info['seconds']:.0f} s", file=sys.stderr
+    )
+
+
 def _cached_describe(path, model, seq, cfg):
     """The dataset's descriptors, read from `path` when it exists (else computed, and saved there if given)."""
     from orchnet.inference import describe
@@ -235,8 +318,31 @@ def drift_odometry(poses: np.ndarray, scale: float = 0.01, yaw_per_m: float = np
     return out
 
 
-def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "none") -> dict:
-    """The detector's accepted loops over the dump: {"loops": [(query, match, pose)], "reasons": Counter}."""
+def load_near(paths: list[Path], z: dict) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """{query frame: (database frames, fitness, T_match_query)} from `near` dumps of the same dataset."""
+    out = {}
+    for p in paths:
+        n = np.load(p)
+        info = json.loads(str(n["info"]))
+        if (info["dataset"], info["map"]) != (z["info"]["dataset"], z["info"]["map"]):
+            raise SystemExit(
+                f"error: {p}: a near dump of {info['dataset']} (map {info['map']}), not of the dump's runs"
+            )
+        for r, j in enumerate(n["frames"]):
+            keep = n["near_idx"][r] >= 0
+            out[int(j)] = (n["near_idx"][r][keep], n["near_fit"][r][keep], n["near_pose"][r][keep])
+        out.setdefault("stride", int(info["stride"]))  # type: ignore[call-overload]
+    return out
+
+
+def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "none", near: dict | None = None) -> dict:
+    """The detector's accepted loops over the dump: {"loops": [(query, match, pose)], "reasons": Counter}.
+
+    With `near` (load_near) the odometry's proposals are looked up there: the database frame
+    nearest the predicted position (the detector's choice) is replaced by the registered near
+    frame closest to it in frame index (at most stride // 2 + 1 frames apart), else it is counted
+    as "(proposal not registered)".
+    """
     from orchnet.loops.aliasing import AliasingFilter, AliasingSettings, Alternative, registration_reason
     from orchnet.loops.detector import LoopCandidate
 
@@ -250,7 +356,7 @@ def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "no
     db_poses = z["db_poses"] if odometry != "none" else None
     if odometry == "drift" and not z["cross"]:
         db_poses = q_poses  # one run: the database poses are the same odometry
-    loops, reasons = [], Counter()
+    loops, reasons, kept = [], Counter(), {}
     for r, j in enumerate(z["frames"]):
         cands = []
         for c, m in enumerate(z["idx"][r]):
@@ -277,11 +383,69 @@ def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "no
             def match_pose(m):
                 return None if db_poses is None else db_poses[m]
 
-            ok = filt.step(int(j), None if q_poses is None else q_poses[j], cands, alts, match_pose)
+            def propose(predicted, exclude, j=int(j), r=r):
+                if near is None or db_poses is None:
+                    return []
+                end = len(db_poses) if z["cross"] else max(0, j - int(z["info"]["window"]))
+                gap = np.linalg.norm(db_poses[:end, :3, 3] - predicted[:3, 3], axis=1)
+                out = []
+                for m in np.argsort(gap, kind="stable"):
+                    if len(out) >= filt.settings.odometry_proposals or not gap[m] <= filt.settings.proposal_m:
+                        break
+                    if int(m) in exclude:
+                        continue
+                    idx, fit, pose = near.get(j, (np.zeros(0, int), None, None))
+                    if len(idx) == 0 or np.min(np.abs(idx - m)) > near["stride"] // 2 + 1:
+                        reasons["(proposal not registered)"] += 1
+                        continue
+                    c = int(np.argmin(np.abs(idx - m)))
+                    f, t, mm = float(fit[c]), pose[c], int(idx[c])
+                    why = registration_reason(f, float(np.linalg.norm(t[:3, 3])), threshold, max_t)
+                    d = float(np.linalg.norm(z["q_desc"][j].astype(np.float64) - z["db_desc"][mm].astype(np.float64)))
+                    out.append(LoopCandidate(j, mm, d, f, t, accepted=why is None, reason=why))
+                return out
+
+            ok = filt.step(int(j), None if q_poses is None else q_poses[j], cands, alts, match_pose, propose, max_t)
         for c in cands:
             reasons[(c.reason or "accepted").split(":")[0]] += 1
+            if c.source != "descriptor":
+                reasons[f"({c.source} proposals)"] += 1
+        reasons["(late confirmations)"] += sum(c.confirmed_at is not None for c in ok)
         loops += [(c.query, c.match, c.relative_pose) for c in ok]
-    return {"loops": loops, "reasons": reasons}
+        kept[int(j)] = cands
+    return {"loops": loops, "reasons": reasons, "candidates": kept}
+
+
+def lost(z: dict, gt, rep: dict) -> dict:
+    """Where the anchors' true loops are lost: per anchor, the first word of the reason its best true candidate got.
+
+    "accepted" = a true loop accepted for it (late ones included); "no true candidate" = none of its
+    candidates (top-k and odometry proposals) is a positive, the descriptor's ceiling; "not_best
+    (false chosen)" = a false candidate of the same query was chosen over the true one. An anchor
+    that also got a false loop is counted under "... [false accepted]".
+    """
+    got: dict[int, set] = {}
+    for j, m, _ in rep["loops"]:
+        got.setdefault(int(j), set()).add(int(m))
+    out = Counter()
+    for j in gt.anchors:
+        if int(j) not in rep["candidates"]:
+            continue
+        pos = set(gt.positives_of(j).tolist())
+        acc = got.get(int(j), set())
+        if acc & pos:
+            out["accepted"] += 1
+            continue
+        true = [c for c in rep["candidates"][int(j)] if c.match in pos]
+        if not true:
+            key = "no true candidate"
+        else:
+            t = max(true, key=lambda c: c.fitness if c.fitness is not None else -1.0)
+            key = (t.reason or "accepted").split(":")[0]
+            if key == "not_best":
+                key = "not_best (false chosen)"
+        out[key + (" [false accepted]" if acc else "")] += 1
+    return dict(out.most_common())
 
 
 def score(z: dict, gt, loops: list) -> dict:
@@ -368,17 +532,18 @@ def score_cmd(args: argparse.Namespace) -> None:
     alias = {**AliasingSettings().to_dict(), **args.aliasing}
     alias.pop("row_spacing")
     out = {"info": z["info"], "queries": int(len(z["frames"])), **recall_at_1(z, gt)}
+    near = load_near(args.near, z) if args.near else None
     for name, a in (("plain", None), ("aliasing", alias)):
-        rep = replay(z, thr0, a, args.odometry)
-        out[name] = {**score(z, gt, rep["loops"]), "reasons": dict(rep["reasons"])}
+        rep = replay(z, thr0, a, args.odometry, near)
+        out[name] = {**score(z, gt, rep["loops"]), "reasons": dict(rep["reasons"]), "lost": lost(z, gt, rep)}
     out["aliasing_settings"] = alias
     out["odometry"] = args.odometry
-    thresholds = args.thresholds or [round(t, 2) for t in np.arange(0.6, 0.951, 0.05)]
+    thresholds = [] if args.no_curve else args.thresholds or [round(t, 2) for t in np.arange(0.6, 0.951, 0.05)]
     curves: dict[str, list[dict]] = {"verified only": [], "with aliasing tests": []}
     for t in thresholds:
         curves["verified only"].append({"threshold": t, **score(z, gt, replay(z, t, None)["loops"])})
         curves["with aliasing tests"].append(
-            {"threshold": t, **score(z, gt, replay(z, t, alias, args.odometry)["loops"])}
+            {"threshold": t, **score(z, gt, replay(z, t, alias, args.odometry, near)["loops"])}
         )
     out["pr_curve"] = curves
     if args.grid:
@@ -392,7 +557,7 @@ def score_cmd(args: argparse.Namespace) -> None:
                             "threshold": t,
                             "margin": margin,
                             "sequence_length": length,
-                            **score(z, gt, replay(z, t, a, args.odometry)["loops"]),
+                            **score(z, gt, replay(z, t, a, args.odometry, near)["loops"]),
                         }
                     )
         out["grid"] = grid
@@ -418,6 +583,15 @@ def main() -> None:
     r.add_argument("--dump", type=Path, required=True)
     r.add_argument("--descriptors", type=Path, help="cache of the query run's descriptors (.npy)")
     r.add_argument("--map-descriptors", type=Path, help="cache of the map run's descriptors (.npy)")
+    n = sub.add_parser("near", help="register each query against the database frames near its true position")
+    n.add_argument("--dataset", type=Path, required=True, help="the query run")
+    n.add_argument("--map", type=Path, default=None, help="database run (default: the query run itself)")
+    n.add_argument("--verifier", type=json.loads, default={}, help="Verifier settings as JSON")
+    n.add_argument("--near-m", type=float, default=2.0, help="database frames within this distance (metres)")
+    n.add_argument("--stride", type=int, default=2, help="every stride-th of them")
+    n.add_argument("--start", type=int, default=0)
+    n.add_argument("--stop", type=int, default=None)
+    n.add_argument("--dump", type=Path, required=True)
     s = sub.add_parser("score", help="score saved registrations with and without the aliasing tests")
     s.add_argument("--dump", type=Path, nargs="+", required=True)
     s.add_argument("--aliasing", type=json.loads, default={}, help="AliasingSettings as JSON (default: defaults)")
@@ -426,6 +600,8 @@ def main() -> None:
     s.add_argument("--grid", action="store_true", help="also score a grid of margins and sequence lengths")
     s.add_argument("--top-k", type=int, default=None, help="score the first k candidates of the dumps' lists")
     s.add_argument("--range", type=int, nargs=2, metavar=("START", "STOP"), help="score only these query frames")
+    s.add_argument("--near", type=Path, nargs="*", default=[], help="`near` dumps: the odometry's proposals")
+    s.add_argument("--no-curve", action="store_true", help="skip the precision-recall curve (faster)")
     s.add_argument("--json", type=Path)
     s.add_argument("--plot", type=Path, help="precision-recall curve over the fitness threshold (PNG)")
     argv = sys.argv[1:]
@@ -468,12 +644,16 @@ def main() -> None:
                     plot=None,
                     range=None,
                     top_k=None,
+                    near=[],
+                    no_curve=False,
                 )
             )
         return
     args = ap.parse_args()
     if args.cmd == "register":
         register(args)
+    elif args.cmd == "near":
+        near(args)
     else:
         score_cmd(args)
 

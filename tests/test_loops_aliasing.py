@@ -22,6 +22,12 @@ def test_settings_round_trip_and_validation():
     for bad in ({"margin": -0.1}, {"margin": 2.0}, {"sequence_length": 1.5}, {"row_spacing": 0}, {"lane_shifts": [0]}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             AliasingSettings.from_dict(bad)
+    bad_new = ({"sequence_open": -1}, {"proposal_m": 0.0}, {"support_fitness": 1.5}, {"late_confirmations": 1})
+    for bad in bad_new + ({"odometry_proposals": 0.5}, {"odometry_overrule": "yes"}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            AliasingSettings.from_dict(bad)
+    assert AliasingSettings.from_dict({"support_fitness": None}).support_fitness is None
+    assert AliasingSettings(support_fitness=0.7).to_dict()["support_fitness"] == 0.7
     with pytest.raises(ConfigError, match="unknown aliasing setting 'margn'"):
         AliasingSettings.from_dict({"margn": 0.1})
 
@@ -63,9 +69,11 @@ def _shift(x=0.0, y=0.0):
 
 
 def _filter(**kw):
+    """A filter with the sequence test off and, unless asked for, none of the rules that rely on earlier loops."""
     from orchnet.loops.aliasing import AliasingFilter, AliasingSettings
 
-    return AliasingFilter(AliasingSettings(**{"sequence_length": 0, **kw}))
+    base = {"sequence_length": 0, "late_confirmations": False, "sequence_open": 0, "odometry_proposals": 0}
+    return AliasingFilter(AliasingSettings(**{**base, "odometry_overrule": False, **kw}))
 
 
 def _none(c):
@@ -174,6 +182,127 @@ def test_odometry_tolerance_grows_with_the_path():
     # 2 m off after 39 m: within 0.5 + 0.05 * 39 = 2.45 m
     c = _cand(40, 200, 0.9, t=_shift(x=39.0 + 2.0))
     assert f.step(40, _shift(x=39.0), [c], _none, db.get) == [c], c.reason
+
+
+# ---- the rules that build on earlier loops: late confirmations, open sequences, the odometry's say
+def test_late_confirmations_report_the_pending_queries_of_a_sequence():
+    seq = {"sequence_length": 3, "sequence_gap": 0, "sequence_frames": 2}
+    f = _filter(**seq, late_confirmations=True)
+    c = [_cand(q, 100 + (q - 10), 0.9) for q in range(10, 13)]
+    assert f.step(10, None, [c[0]], _none, _no_pose) == [] and f.step(11, None, [c[1]], _none, _no_pose) == []
+    assert c[0].reason.startswith("sequence") and c[0].confirmed_at is None
+    out = f.step(12, None, [c[2]], _none, _no_pose)
+    assert out == [c[2], c[0], c[1]]  # this query's loop first, then the earlier ones, oldest first
+    assert c[2].confirmed_at is None and [x.confirmed_at for x in out[1:]] == [12, 12]
+    assert all(x.accepted and x.reason.startswith("accepted: late") for x in out[1:])
+    # off: only the completing query's loop, the earlier ones stay pending
+    g = _filter(**seq, late_confirmations=False)
+    d = [_cand(q, 100 + (q - 10), 0.9) for q in range(10, 13)]
+    assert [g.step(q, None, [x], _none, _no_pose) for q, x in zip(range(10, 13), d)][-1] == [d[2]]
+    assert d[0].accepted is False and d[0].reason.startswith("sequence")
+    # a pending candidate elsewhere is not confirmed by a sequence it is no part of
+    h = _filter(sequence_length=2, sequence_gap=1, sequence_frames=2, late_confirmations=True)
+    far, a, b = _cand(10, 400, 0.9), _cand(11, 100, 0.9), _cand(12, 101, 0.9)
+    h.step(10, None, [far], _none, _no_pose)
+    h.step(11, None, [a], _none, _no_pose)
+    assert h.step(12, None, [b], _none, _no_pose) == [b, a] and far.accepted is False
+
+
+def test_an_open_sequence_accepts_the_next_continuing_query_without_waiting():
+    seq = {"sequence_length": 3, "sequence_gap": 0, "sequence_frames": 2}
+
+    def run(**kw):
+        f = _filter(**seq, **kw)
+        for q in range(10, 13):  # confirmed at 12
+            f.step(q, None, [_cand(q, 100 + (q - 10), 0.9)], _none, _no_pose)
+        f.step(13, None, [], _none, _no_pose)  # a query without a candidate breaks the support (gap 0)
+        return f
+
+    c = _cand(14, 104, 0.9)
+    assert run(sequence_open=3).step(14, None, [c], _none, _no_pose) == [c]
+    assert "continues the sequence accepted at query 12" in c.reason
+    c = _cand(14, 104, 0.9)
+    assert run(sequence_open=0).step(14, None, [c], _none, _no_pose) == [] and c.reason.startswith("sequence")
+    # a candidate that does not continue it (another place) waits for its own sequence
+    c = _cand(14, 300, 0.9)
+    assert run(sequence_open=3).step(14, None, [c], _none, _no_pose) == [] and c.reason.startswith("sequence")
+    # the sequence closes sequence_open queries after its last loop
+    f = run(sequence_open=3)
+    f.step(14, None, [], _none, _no_pose)
+    f.step(15, None, [], _none, _no_pose)
+    c = _cand(16, 106, 0.9)
+    assert f.step(16, None, [c], _none, _no_pose) == [] and c.reason.startswith("sequence")
+
+
+def _lane_world():
+    """Database frames 100..129 along lane 0 (x = 0.3 m steps) and an odometry frame offset 2 m in x."""
+    db = {m: _shift(x=0.3 * (m - 100)) for m in range(100, 130)}
+    odo = {q: _shift(x=0.3 * (q - 10) - 2.0) for q in range(10, 40)}  # query q is where frame 100 + q - 10 was
+    return db, odo
+
+
+def test_odometry_of_a_confirmed_loop_overrules_a_lane_alias():
+    from orchnet.loops.aliasing import Alternative
+
+    db, odo = _lane_world()
+    alias = [Alternative(0.89, _shift(y=SPACING), "lane+1")]  # the lane over explains the query as well
+
+    def run(**kw):
+        f = _filter(odometry_tolerance_m=0.5, odometry_drift=0.02, **kw)
+        first = _cand(10, 100, 0.9)
+        assert f.step(10, odo[10], [first], _none, db.get) == [first]  # no alternative: the first loop
+        c = _cand(11, 101, 0.9)
+        return f, c, f.step(11, odo[11], [c], lambda _: alias, db.get)
+
+    f, c, out = run(odometry_overrule=True)
+    assert out == [c] and "overruled by the odometry" in c.reason and "loop at query 10" in c.reason
+    f, c, out = run(odometry_overrule=False)
+    assert out == [] and c.reason.startswith("lane_alias")
+    # the candidate itself a lane over (3.5 m off the odometry's prediction) is not overruled in
+    f, _, _ = run(odometry_overrule=True)
+    wrong = _cand(12, 102, 0.9, t=_shift(y=SPACING))
+    alias2 = [Alternative(0.89, _shift(y=2 * SPACING), "lane+1")]
+    assert f.step(12, odo[12], [wrong], lambda _: alias2, db.get) == [] and wrong.reason.startswith("lane_alias")
+    # after a long path the tolerance reaches half a row spacing: the odometry no longer tells the lanes apart
+    f, _, _ = run(odometry_overrule=True)
+    for q in range(12, 20):
+        f.step(q, _shift(x=200.0 * (q - 11)), [], _none, db.get)  # 1.6 km of odometry, no loop
+    late = _cand(20, 110, 0.9, t=np.linalg.inv(db[110]) @ _shift(x=1600.0))
+    late_pose = _shift(x=1600.0 - 2.0)
+    assert f.step(20, late_pose, [late], lambda _: alias, db.get) == [] and late.reason.startswith("lane_alias")
+
+
+def test_odometry_proposes_the_database_frame_it_predicts():
+    from orchnet.loops.detector import LoopCandidate
+
+    db, odo = _lane_world()
+    asked = []
+
+    def propose(predicted, exclude):
+        asked.append((predicted.copy(), set(exclude)))
+        m = 100 + int(round(predicted[0, 3] / 0.3))  # the frame nearest the prediction
+        t = np.linalg.inv(db[m]) @ predicted
+        return [LoopCandidate(15, m, 2.0, 0.85, t, accepted=True, reason=None)]
+
+    for n in (1, 0):
+        asked.clear()
+        f = _filter(odometry_proposals=n, odometry_overrule=True, odometry_tolerance_m=1.0)
+        first = _cand(10, 100, 0.9)
+        assert f.step(10, odo[10], [first], _none, db.get, propose) == [first]
+        assert asked == []  # no loop yet: nothing to predict from
+        junk = _cand(15, 125, 0.95, t=_shift(y=SPACING))  # the descriptor's top-1: elsewhere
+        cands = [junk]
+        out = f.step(15, odo[15], cands, _none, db.get, propose)
+        if n == 0:
+            assert asked == [] and len(cands) == 1
+            continue
+        ((predicted, exclude),) = asked
+        # predicted = offset of the loop at query 10 (D = P_100 @ T @ inv(P_odo10)) applied to the odometry
+        offset = db[100] @ np.eye(4) @ np.linalg.inv(odo[10])
+        np.testing.assert_allclose(predicted, offset @ odo[15], atol=1e-9)
+        assert exclude == {125} and len(cands) == 2 and cands[1].source == "odometry" and cands[1].match == 105
+        assert out == [cands[1]] and "agrees with the odometry" in cands[1].reason
+        assert junk.accepted is False and junk.reason.startswith("not_best: frame 105 agrees with the odometry")
 
 
 # ---- registration on synthetic lanes ----------------------------------------------------------
@@ -316,6 +445,33 @@ def test_query_mode_searches_the_map_and_inserts_nothing(tmp_path, tiny_model):
     assert m.add(_scan(world, 20.0, 0.0), mode="query")[0].query == 1
     with pytest.raises(ConfigError, match="mode='qery'"):
         m.add(_scan(world, 0.0, 0.0), mode="qery")
+
+
+def test_detector_registers_the_frame_its_odometry_predicts(tiny_model):
+    """After one accepted loop, add() verifies the stored frame nearest the predicted pose, unranked or not."""
+    from orchnet.loops import LoopDetector
+
+    world = _orchard(periodic=False, seed=3)
+    det = LoopDetector.from_checkpoint(tiny_model, window=50, verify=True, top_k=2)
+    for x in (10.0, 20.0):
+        det.add(_scan(world, x, 0.0), pose=_shift(x=x))  # inside the window: nothing is registered yet
+    for proposals in (1, 0):
+        det.set_aliasing({"sequence_length": 0, "odometry_proposals": proposals})
+        det.max_distance = None
+        # the odometry's frame is 5 m off the map's; the first loop comes from the descriptor's list
+        (first,) = det.add(_scan(world, 10.3, 0.0), pose=_shift(x=5.3), mode="query")
+        assert first.match == 0 and first.source == "descriptor"
+        det.max_distance = 0.0  # from now on the descriptor proposes nothing
+        loops = det.add(_scan(world, 20.2, 0.0), pose=_shift(x=15.2), mode="query")
+        assert det.last_candidates == []
+        if proposals == 0:
+            assert loops == [] and det.last_proposals == []
+            continue
+        (c,) = det.last_proposals
+        assert loops == [c] and c.match == 1 and c.source == "odometry" and c.fitness > 0.8
+        assert "agrees with the odometry of the loop at query 0" in c.reason
+        np.testing.assert_allclose(c.relative_pose[:2, 3], [0.2, 0.0], atol=0.3)
+        assert c.to_dict()["source"] == "odometry" and np.isfinite(c.distance)
 
 
 def test_localisation_proposer_uses_the_same_rejection(verifier):

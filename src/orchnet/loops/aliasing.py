@@ -21,8 +21,27 @@ a verified candidate is trusted only after three tests, in this order (each can 
    previous `sequence_length` - 1 + `sequence_gap` queries also hold candidates that passed 1
    and 2 and whose matches lie within `sequence_frames` frames per frame of query distance of
    this one's match (either direction: a lane can be driven the other way). The loop is
-   reported at the query that completes the sequence (an online detector cannot look ahead), so
-   the first queries of a revisit report none.
+   reported at the query that completes the sequence; with `late_confirmations` the pending
+   loops of the earlier queries of that sequence are reported then too (`confirmed_at` = the
+   confirming query). A sequence stays open `sequence_open` queries after its latest loop: a
+   candidate whose match continues it (within `sequence_frames` frames per query) is accepted at
+   once, without waiting for a sequence of its own.
+
+The latest accepted loop's offset D (when add() gets poses) predicts where each later query lies
+in the map, within odometry_tolerance_m + odometry_drift x (path since that loop). While that
+tolerance is below half a row spacing the odometry tells the lanes apart (an alternative a lane
+over disagrees with it by a whole row spacing), so:
+
+- `odometry_overrule`: a candidate that agrees with the prediction is preferred over those that
+  do not, the alternatives (lane shifts, other top-k candidates) that disagree with the prediction
+  cannot make it `lane_alias`/`ambiguous` (its lane shifts are not registered), and it needs
+  neither the vote nor a sequence (the loop it agrees with was confirmed);
+- `odometry_proposals`: that many database frames nearest the predicted position (within
+  `proposal_m`) are registered from the predicted pose and join the candidates (source
+  "odometry"), whether or not the descriptor ranked them;
+- `support_fitness` (None: off): a candidate whose registration fitness fell below the
+  verifier's threshold but reaches this one is still eligible when it agrees with the prediction
+  or continues an open sequence.
 
 Every candidate gets a `reason` (see REASONS); `AliasingFilter.step` is the single decision
 path the detector, the localisation proposer and the measurement replay in
@@ -100,6 +119,12 @@ class AliasingSettings:
     sequence_length: int = 3
     sequence_gap: int = 1
     sequence_frames: int = 5
+    late_confirmations: bool = True
+    sequence_open: int = 10
+    odometry_overrule: bool = True
+    odometry_proposals: int = 1
+    proposal_m: float = 1.0
+    support_fitness: float | None = None
 
     def __post_init__(self) -> None:
         checks = {
@@ -119,6 +144,15 @@ class AliasingSettings:
             "sequence_length": (_whole(self.sequence_length, 0), "a whole number of queries >= 0 (0: off)"),
             "sequence_gap": (_whole(self.sequence_gap, 0), "a whole number of queries >= 0"),
             "sequence_frames": (_whole(self.sequence_frames, 0), "a whole number of frames >= 0"),
+            "late_confirmations": (isinstance(self.late_confirmations, bool), "true or false"),
+            "sequence_open": (_whole(self.sequence_open, 0), "a whole number of queries >= 0 (0: off)"),
+            "odometry_overrule": (isinstance(self.odometry_overrule, bool), "true or false"),
+            "odometry_proposals": (_whole(self.odometry_proposals, 0), "a whole number of frames >= 0 (0: off)"),
+            "proposal_m": (_real(self.proposal_m, 0.0, strict=True), "metres > 0"),
+            "support_fitness": (
+                self.support_fitness is None or (_real(self.support_fitness, 0.0) and self.support_fitness <= 1.0),
+                "a fitness in [0, 1], or null (the verifier's threshold)",
+            ),
         }
         for key, (ok, expected) in checks.items():
             if not ok:
@@ -166,6 +200,7 @@ class Alternative:
     relative_pose: np.ndarray
     label: str
     reference: float | None = None
+    match: int | None = None  # the database frame of another top-k candidate (None: a lane shift)
 
 
 # ---- registration from a given seed ------------------------------------------------------------
@@ -250,14 +285,33 @@ class _Evidence:
     match: int
     offset: np.ndarray | None  # D = P_match T inv(P_query), None without poses
     path: float  # odometry path length at the query (metres), nan without poses
+    candidate: LoopCandidate | None = None  # the query's best candidate (a pending one may be confirmed late)
+
+
+@dataclass
+class _Reference:
+    """The latest accepted loop's map-to-odometry offset, where it still tells the lanes apart."""
+
+    evidence: _Evidence
+    predicted: np.ndarray  # the query's pose in the map frame (4x4) by that offset and the odometry
+    tolerance: float  # metres, < half a row spacing
+
+
+#: a candidate proposed by the odometry gets this `source` (the descriptor's top-k: "descriptor")
+ODOMETRY_SOURCE = "odometry"
+
+#: propose(predicted, exclude) -> registered candidates of the database frames nearest `predicted`
+#: (4x4, the query's pose in the map frame), none of them in `exclude` (the top-k matches)
+Proposer = Callable[[np.ndarray, set], list["LoopCandidate"]]
 
 
 class AliasingFilter:
     """The online aliasing tests of one stream of queries (see the module docstring).
 
     `step` takes the verified candidates of one query (registration fitness and pose set, with
-    `accepted` False where the registration itself failed) and returns the trusted loop (a list
-    of at most one candidate); every candidate's `accepted` and `reason` are set.
+    `accepted` False where the registration itself failed) and returns the trusted loops: at most
+    one of this query, first, then the pending loops of earlier queries its sequence confirmed
+    (`confirmed_at` set). Every candidate's `accepted` and `reason` are set.
     """
 
     def __init__(self, settings: AliasingSettings) -> None:
@@ -269,6 +323,8 @@ class AliasingFilter:
         self._pool: deque[_Evidence] = deque()
         self._last_pose: np.ndarray | None = None
         self._path = 0.0
+        self._open: tuple[int, int] | None = None  # (query, match) of the latest accepted loop
+        self._anchor: _Evidence | None = None  # the latest accepted loop with an offset
 
     def reset(self) -> None:
         """Forget every earlier query (a new stream)."""
@@ -283,6 +339,17 @@ class AliasingFilter:
         self._last_pose = np.asarray(pose, dtype=np.float64)
         return self._path
 
+    def _reference(self, query_pose: np.ndarray | None, path: float) -> _Reference | None:
+        """The latest accepted loop's prediction of this query, when its tolerance is below half a row spacing."""
+        s, a = self.settings, self._anchor
+        wanted = s.odometry_overrule or s.odometry_proposals > 0
+        if not (s.odometry and wanted) or a is None or a.offset is None or not _finite_pose(query_pose):
+            return None
+        tol = s.odometry_tolerance_m + s.odometry_drift * abs(path - a.path)
+        if not tol < s.row_spacing / 2:
+            return None
+        return _Reference(evidence=a, predicted=a.offset @ query_pose, tolerance=tol)
+
     def step(
         self,
         query: int,
@@ -290,19 +357,46 @@ class AliasingFilter:
         candidates: list[LoopCandidate],
         alternatives: Callable[[LoopCandidate], list[Alternative]],
         match_pose: Callable[[int], np.ndarray | None],
+        propose: Proposer | None = None,
+        max_translation: float = math.inf,
     ) -> list[LoopCandidate]:
         """Decide one query's candidates (see the class docstring); `alternatives(c)` registers c's lane shifts.
 
         Steps are consecutive queries (frames for the detector, calls for a localisation proposer);
-        `query` numbers them, in increasing order.
+        `query` numbers them, in increasing order. `propose` (see `Proposer`) registers the database
+        frames the odometry predicts (setting odometry_proposals); they are appended to
+        `candidates`, with source "odometry". `max_translation` bounds the registered translation
+        of a candidate below the registration threshold that `support_fitness` admits.
         """
+        s = self.settings
         path = self._advance(query_pose)
-        while self._pool and self._pool[0].query < query - self.settings.odometry_window:
+        while self._pool and self._pool[0].query < query - s.odometry_window:
             self._pool.popleft()
+        ref = self._reference(query_pose, path)
+        if ref is not None and propose is not None and s.odometry_proposals > 0:
+            for c in propose(ref.predicted, {c.match for c in candidates}):
+                c.source = ODOMETRY_SOURCE
+                candidates.append(c)
         evidence: list[_Evidence] = []
-        out = self._decide(query, query_pose, path, candidates, alternatives, match_pose, evidence)
+        out = self._decide(
+            query, query_pose, path, candidates, alternatives, match_pose, evidence, ref, max_translation
+        )
         self._recent.append(evidence[0] if evidence else None)
+        if out:
+            self._open = (query, out[0].match)
+            if evidence and evidence[0].offset is not None:
+                self._anchor = evidence[0]
         return out
+
+    @staticmethod
+    def _map_position(
+        c: LoopCandidate | Alternative, match: int | None, match_pose: Callable[[int], np.ndarray | None]
+    ) -> np.ndarray | None:
+        """Where c puts the query in the map frame (None without the match's pose)."""
+        p = None if match is None else match_pose(match)
+        if not _finite_pose(p) or c.relative_pose is None:
+            return None
+        return (p @ c.relative_pose)[:3, 3]
 
     def _decide(
         self,
@@ -313,19 +407,81 @@ class AliasingFilter:
         alternatives: Callable[[LoopCandidate], list[Alternative]],
         match_pose: Callable[[int], np.ndarray | None],
         evidence: list[_Evidence],
+        ref: _Reference | None,
+        max_translation: float,
     ) -> list[LoopCandidate]:
         s = self.settings
+
+        def odometry_error(c: LoopCandidate) -> float:
+            """Metres between where c puts the query and where the reference loop's odometry does (inf: unknown)."""
+            if ref is None:
+                return math.inf
+            here = self._map_position(c, c.match, match_pose)
+            return math.inf if here is None else float(np.linalg.norm(here - ref.predicted[:3, 3]))
+
+        def continues(c: LoopCandidate) -> bool:
+            if self._open is None or s.sequence_length <= 1 or s.sequence_open <= 0:
+                return False
+            dq = query - self._open[0]
+            return 0 < dq <= s.sequence_open and abs(c.match - self._open[1]) <= s.sequence_frames * dq
+
+        def agrees_odometry(c: LoopCandidate) -> bool:
+            return s.odometry_overrule and ref is not None and odometry_error(c) <= ref.tolerance
+
+        def supported(c: LoopCandidate) -> bool:
+            return agrees_odometry(c) or continues(c)
+
         passed = [c for c in candidates if c.accepted]
-        if not passed:
+        relaxed = []
+        if s.support_fitness is not None:
+            for c in candidates:
+                if (
+                    c.accepted
+                    or c.fitness is None
+                    or c.relative_pose is None
+                    or not (c.reason or "").startswith("fitness")
+                ):
+                    continue
+                if c.fitness >= s.support_fitness and np.linalg.norm(c.relative_pose[:3, 3]) <= max_translation:
+                    if supported(c):
+                        relaxed.append(c)
+        eligible = passed + relaxed
+        if not eligible:
             return []
-        passed.sort(key=lambda c: (-(c.fitness or 0.0), c.distance, c.match))
-        best = passed[0]
-        for c in passed[1:]:
-            c.accepted, c.reason = False, f"not_best: frame {best.match} fits better ({best.fitness:.3f})"
-        # 1. uniqueness
-        others = self._topk_alternatives(best, candidates, match_pose)
-        alts = [a for a in alternatives(best) if not _same_pose(a.relative_pose, best.relative_pose, s.same_pose_m)]
+        agrees = {id(c): agrees_odometry(c) for c in eligible}
+        cont = {id(c): continues(c) for c in eligible}
+        eligible.sort(key=lambda c: (not agrees[id(c)], not cont[id(c)], -(c.fitness or 0.0), c.distance, c.match))
+        best = eligible[0]
+        why_best = (
+            "agrees with the odometry"
+            if agrees[id(best)]
+            else "continues the confirmed sequence"
+            if cont[id(best)]
+            else "fits better"
+        )
+        for c in eligible[1:]:
+            if c.accepted:
+                c.accepted = False
+                c.reason = f"not_best: frame {best.match} {why_best} ({best.fitness:.3f})"
         fit = float(best.fitness or 0.0)
+        low_note = "" if best.accepted else f", fitness {fit:.3f} >= support_fitness {s.support_fitness:g}"
+        # 1. uniqueness; a candidate that agrees with the reference loop's odometry cannot be a lane
+        #    over (its tolerance is below half a row spacing): the alternatives that disagree with
+        #    the odometry are overruled and its lane shifts are not registered
+        overrule = agrees[id(best)]
+        others = self._topk_alternatives(best, candidates, match_pose)
+        alts = [] if overrule else alternatives(best)
+        alts = [a for a in alts if not _same_pose(a.relative_pose, best.relative_pose, s.same_pose_m)]
+        overruled = 0
+        if overrule:
+            keep = []
+            for a in others:
+                there = self._map_position(a, a.match, match_pose)
+                if there is not None and float(np.linalg.norm(there - ref.predicted[:3, 3])) > ref.tolerance:
+                    overruled += 1
+                else:
+                    keep.append(a)
+            others = keep
 
         def lead(a: Alternative) -> float:
             return (fit if a.reference is None else a.reference) - a.fitness
@@ -334,41 +490,68 @@ class AliasingFilter:
         best.alternative_fitness = None if best_alt is None else float(best_alt.fitness)
         if best_alt is not None and lead(best_alt) < s.margin:
             code = "lane_alias" if best_alt.label.startswith("lane") else "ambiguous"
-            ref = fit if best_alt.reference is None else best_alt.reference
+            ref_fit = fit if best_alt.reference is None else best_alt.reference
             best.accepted = False
             best.reason = (
-                f"{code}: {best_alt.label} reaches fitness {best_alt.fitness:.3f} against {ref:.3f} "
+                f"{code}: {best_alt.label} reaches fitness {best_alt.fitness:.3f} against {ref_fit:.3f} "
                 f"(margin {s.margin:g})"
             )
             return []
         margin_note = "no alternative" if best_alt is None else f"margin {lead(best_alt):.3f}"
+        if overrule:
+            margin_note += f", lane shifts and {overruled} other candidates overruled by the odometry"
         # 2. odometry consistency
-        ev = _Evidence(query=query, match=best.match, offset=None, path=path)
+        ev = _Evidence(query=query, match=best.match, offset=None, path=path, candidate=best)
         p_m = match_pose(best.match)
         odo_note = ""
         if s.odometry and _finite_pose(query_pose) and _finite_pose(p_m) and best.relative_pose is not None:
             ev.offset = p_m @ best.relative_pose @ np.linalg.inv(query_pose)
             agree, disagree = self._vote(ev, query_pose)
             self._pool.append(ev)
-            if disagree > agree:
+            if agrees[id(best)]:
+                odo_note = (
+                    f", agrees with the odometry of the loop at query {ref.evidence.query} "
+                    f"({odometry_error(best):.2f} m <= {ref.tolerance:.2f} m)"
+                )
+            elif disagree > agree:
                 best.accepted = False
                 best.reason = f"odometry: disagrees with {disagree} of {agree + disagree} recent loops"
                 return []
-            odo_note = f", odometry agrees with {agree}/{agree + disagree}"
+            else:
+                odo_note = f", odometry agrees with {agree}/{agree + disagree}"
         evidence.append(ev)
-        # 3. sequential consistency
+        # 3. sequential consistency (a loop the confirmed loop's odometry supports needs none)
         seq_note = ""
-        if s.sequence_length > 1:
+        late: list[LoopCandidate] = []
+        if s.sequence_length > 1 and not agrees[id(best)]:
             need = s.sequence_length - 1
-            support = self._support(query, best.match)
-            if support < need:
-                best.accepted = False
-                best.reason = f"sequence: {support} of the previous {need} queries agree (pending)"
-                return []
-            seq_note = f", sequence {support + 1}/{s.sequence_length}"
+            if cont[id(best)]:
+                seq_note = f", continues the sequence accepted at query {self._open[0]}"
+            else:
+                support = self._support(query, best.match)
+                if support < need:
+                    best.accepted = False
+                    best.reason = f"sequence: {support} of the previous {need} queries agree (pending){low_note}"
+                    return []
+                seq_note = f", sequence {support + 1}/{s.sequence_length}"
+                if s.late_confirmations:
+                    late = self._confirm_late(query, best.match)
         best.accepted = True
-        best.reason = f"accepted: {margin_note}{odo_note}{seq_note}"
-        return [best]
+        best.reason = f"accepted: {margin_note}{odo_note}{seq_note}{low_note}"
+        return [best, *late]
+
+    def _confirm_late(self, query: int, match: int) -> list[LoopCandidate]:
+        """The pending loops of the earlier queries of the sequence `query` confirmed, now accepted (oldest first)."""
+        out = []
+        for ev in self._recent:
+            c = ev.candidate if ev is not None else None
+            if c is None or c.accepted or not (c.reason or "").startswith("sequence"):
+                continue
+            if abs(ev.match - match) <= self.settings.sequence_frames * abs(query - ev.query):
+                c.accepted, c.confirmed_at = True, query
+                c.reason = f"accepted: late, its sequence was confirmed at query {query}"
+                out.append(c)
+        return out
 
     def _topk_alternatives(
         self, best: LoopCandidate, candidates: list[LoopCandidate], match_pose: Callable[[int], np.ndarray | None]
@@ -388,7 +571,9 @@ class AliasingFilter:
                 elsewhere = abs(c.match - best.match) > s.same_place_frames
             if elsewhere:
                 out.append(
-                    Alternative(fitness=float(c.fitness), relative_pose=c.relative_pose, label=f"frame {c.match}")
+                    Alternative(
+                        fitness=float(c.fitness), relative_pose=c.relative_pose, label=f"frame {c.match}", match=c.match
+                    )
                 )
         return out
 

@@ -91,6 +91,10 @@ class LoopCandidate:
     reason: str | None = None
     #: the fitness of the best alternative explanation (a lane-shifted registration or another candidate)
     alternative_fitness: float | None = None
+    #: "descriptor" (the top-k search) or "odometry" (the database frame the odometry predicts)
+    source: str = "descriptor"
+    #: for a loop accepted late: the query whose sequence confirmed it (None: accepted at its own query)
+    confirmed_at: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (relative_pose as 4 rows of 4)."""
@@ -103,6 +107,8 @@ class LoopCandidate:
             "accepted": self.accepted,
             "reason": self.reason,
             "alternative_fitness": self.alternative_fitness,
+            "source": self.source,
+            "confirmed_at": self.confirmed_at,
         }
 
 
@@ -285,8 +291,11 @@ class LoopDetector:
         self.aliasing = _aliasing_settings(aliasing, self.verify)
         self._filters = {mode: AliasingFilter(self.aliasing) for mode in ADD_MODES}
         self._queries = 0  # add(mode="query") calls so far: the query's frame number
-        #: every candidate of the last add() call, accepted or not, each with its reason
+        #: every candidate of the last add() call's descriptor search, accepted or not, each with its reason
         self.last_candidates: list[LoopCandidate] = []
+        #: the database frames the odometry proposed in the last add() call (aliasing setting
+        #: odometry_proposals), registered, each with its reason; source "odometry"
+        self.last_proposals: list[LoopCandidate] = []
         self._index = make_index(index, self.dim, **self.index_params)
         self._desc = np.empty((1024, self.dim), dtype=np.float32)
         self._poses: list[np.ndarray] = []
@@ -448,8 +457,10 @@ class LoopDetector:
         else:
             cands = self.search(d, frame)
         self.last_candidates = list(cands)
+        self.last_proposals = []
         if self.verify:
-            cands = self._verify(frame, prepared, cands, None if pose is None else pose_m, self._filters[mode])
+            end = self._n if query else max(0, frame - self.window)
+            cands = self._verify(frame, prepared, d, end, None if pose is None else pose_m, self._filters[mode])
         if query:
             self._queries += 1
             return cands
@@ -480,10 +491,16 @@ class LoopDetector:
                 self._scans[old]._gicp = None
 
     def _verify(
-        self, frame: int, query: PreparedScan, cands: list[LoopCandidate], pose: np.ndarray | None, filt: Any
+        self, frame: int, query: PreparedScan, d: np.ndarray, end: int, pose: np.ndarray | None, filt: Any
     ) -> list[LoopCandidate]:
-        """Register every candidate (fitness, pose, reason set) and apply the aliasing tests; the accepted ones."""
-        from orchnet.loops.aliasing import lane_alternatives, registration_reason
+        """Register the candidates of last_candidates (fitness, pose, reason set), apply the aliasing tests.
+
+        The accepted loops are returned (see AliasingFilter.step); the database frames the odometry
+        proposes (frames 0 ... end - 1) are registered on the filter's request and join last_candidates.
+        """
+        from orchnet.loops.aliasing import lane_alternatives, register_from, registration_reason
+
+        cands = list(self.last_candidates)  # step appends the odometry's proposals: last_proposals
 
         for c in cands:
             if self._scans[c.match] is None:
@@ -512,7 +529,34 @@ class LoopDetector:
         def match_pose(m: int) -> np.ndarray | None:
             return self._poses[m]
 
-        return filt.step(frame, pose, cands, alternatives, match_pose)
+        def propose(predicted: np.ndarray, exclude: set) -> list[LoopCandidate]:
+            # the stored frames nearest the predicted position, registered from the predicted pose
+            s = self.aliasing
+            if end <= 0:
+                return []
+            xyz = np.array([p[:3, 3] for p in self._poses[:end]])
+            gap = np.linalg.norm(xyz - predicted[:3, 3], axis=1)
+            gap[~np.isfinite(gap)] = np.inf
+            out = []
+            for m in np.argsort(gap, kind="stable"):
+                if len(out) >= s.odometry_proposals or not gap[m] <= s.proposal_m:
+                    break
+                m = int(m)
+                if m in exclude or self._scans[m] is None:
+                    continue
+                seed = np.linalg.inv(self._poses[m]) @ predicted
+                self._touch(m)
+                fit, rel = register_from(v, query, self._scans[m], seed, coarse=True)
+                dist = float(np.linalg.norm(self._desc[m].astype(np.float64) - d.astype(np.float64)))
+                c = LoopCandidate(frame, m, dist, fit, rel)
+                c.reason = registration_reason(fit, float(np.linalg.norm(rel[:3, 3])), v.threshold, v.max_translation)
+                c.accepted = c.reason is None
+                out.append(c)
+            return out
+
+        out = filt.step(frame, pose, cands, alternatives, match_pose, propose, v.max_translation)
+        self.last_proposals = cands[len(self.last_candidates) :]
+        return out
 
     def verify_pair(self, query_points: np.ndarray, match: int) -> LoopCandidate:
         """Register a raw scan against stored frame `match` (for re-ranking studies): fitness and pose set."""
