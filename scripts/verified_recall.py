@@ -388,18 +388,21 @@ def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "no
                     return []
                 end = len(db_poses) if z["cross"] else max(0, j - int(z["info"]["window"]))
                 gap = np.linalg.norm(db_poses[:end, :3, 3] - predicted[:3, 3], axis=1)
-                out = []
+                out, taken = [], 0
+                idx, fit, pose = near.get(j, (np.zeros(0, int), None, None))
                 for m in np.argsort(gap, kind="stable"):
-                    if len(out) >= filt.settings.odometry_proposals or not gap[m] <= filt.settings.proposal_m:
+                    if taken >= filt.settings.odometry_proposals or not gap[m] <= filt.settings.proposal_m:
                         break
                     if int(m) in exclude:
                         continue
-                    idx, fit, pose = near.get(j, (np.zeros(0, int), None, None))
+                    taken += 1  # the detector registers this frame; the replay looks it up
                     if len(idx) == 0 or np.min(np.abs(idx - m)) > near["stride"] // 2 + 1:
                         reasons["(proposal not registered)"] += 1
                         continue
                     c = int(np.argmin(np.abs(idx - m)))
                     f, t, mm = float(fit[c]), pose[c], int(idx[c])
+                    if mm in exclude or mm in {o.match for o in out}:
+                        continue
                     why = registration_reason(f, float(np.linalg.norm(t[:3, 3])), threshold, max_t)
                     d = float(np.linalg.norm(z["q_desc"][j].astype(np.float64) - z["db_desc"][mm].astype(np.float64)))
                     out.append(LoopCandidate(j, mm, d, f, t, accepted=why is None, reason=why))

@@ -550,3 +550,48 @@ def test_measurement_replay_makes_the_detectors_decisions(tmp_path, tiny_model, 
     gt = vr.ground_truth(z)
     sc = vr.score(z, gt, replayed["loops"])
     assert sc["accepted"] == len(loops) and sc["anchors"] == int(np.sum(gt.anchors < stop))
+
+
+def test_replay_looks_up_the_odometry_proposals_in_the_near_dump():
+    """verified_recall.replay: the predicted frame's registration comes from the near dump, or is counted missing."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "verified_recall.py"
+    spec = importlib.util.spec_from_file_location("verified_recall", path)
+    vr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(vr)
+    # one run: frames 0-9 drive x = 0, 0.3, ...; frames 10-12 drive it again
+    x = np.r_[0.3 * np.arange(10), 0.3 * np.arange(3)]
+    poses = np.stack([_shift(x=v) for v in x])
+    frames = np.arange(10, 13)
+    eye = np.broadcast_to(np.eye(4), (3, 1, 4, 4)).copy()
+    z = {
+        "frames": frames,
+        "idx": np.array([[0], [7], [7]]),
+        "dist": np.ones((3, 1)),
+        "fit": np.array([[0.9], [0.5], [0.5]]),  # only frame 10's own candidate is a loop
+        "poses": eye,
+        "alt_fit": np.full((3, 4), -1.0),
+        "alt_ref": np.full((3, 4), -1.0),
+        "alt_pose": np.zeros((3, 4, 4, 4)),
+        "alt_col": np.full(3, -1),
+        "q_desc": np.zeros((13, 2), np.float32),
+        "db_desc": np.zeros((13, 2), np.float32),
+        "q_poses": poses,
+        "db_poses": poses,
+        "cross": False,
+        "info": {"verifier": {"max_translation": 10.0}, "lane_shifts": [1, 2], "row_spacing": SPACING, "window": 2},
+    }
+    truth = [np.linalg.inv(poses[m]) @ poses[11] for m in (0, 2)]
+    near = {11: (np.array([0, 2]), np.array([0.85, 0.9]), np.stack(truth)), "stride": 2}
+    settings = {"sequence_length": 0, "margin": 0.05}
+    rep = vr.replay(z, 0.8, settings, "truth", near)
+    # frame 11 is predicted at x = 0.3, nearest frame 1, which the near dump lacks: frame 0 or 2 (one apart) stands in
+    assert [(q, m) for q, m, _ in rep["loops"]] == [(10, 0), (11, 0)]  # frames 0 and 2 tie: the lower index
+    (prop,) = [c for c in rep["candidates"][11] if c.source == "odometry"]
+    assert prop.fitness == 0.85 and "agrees with the odometry" in prop.reason
+    assert rep["reasons"]["(proposal not registered)"] == 1  # frame 12: no near registrations at all
+    # without the near dump (or without poses) nothing is proposed
+    assert [(q, m) for q, m, _ in vr.replay(z, 0.8, settings, "truth", None)["loops"]] == [(10, 0)]
+    assert [(q, m) for q, m, _ in vr.replay(z, 0.8, settings, "none", near)["loops"]] == [(10, 0)]
