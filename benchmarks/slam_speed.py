@@ -1,14 +1,19 @@
 """`orchnet slam` end to end: sweeps per second and each stage's time, the previous serial pipeline beside it.
 
     python benchmarks/slam_speed.py /work/data/v2-quick-s0/summer --sweeps 1000 [--odometry kiss] [--no-previous]
+        [--kiss-threads 1 2] [--set kiss_max_points_per_voxel=10 ...]
 
 Runs the first N sweeps (the place frames among them) twice in this process: first the previous
 implementation (kiss-icp over every sweep, then the place frames through the loop detector and the
 pose graph, one after the other, torch at its default thread count, every candidate verified), then
 the current run_slam (kiss-icp in a worker process, place scans decoded ahead in a thread, torch on
 one thread, candidates the gate would refuse not verified). Prints each stage's seconds and share
-of the wall time, sweeps/s, the ratio, and both runs' ATE and loops, so a speed-up that changed the
-result shows. ORCHNET_KISS_CACHE is ignored (unset for the run).
+of the wall time, sweeps/s (measured here, and run_slam's own `sweeps_per_s`, what `orchnet slam --json`
+prints), the ratio, and both runs' ATE and loops, so a speed-up that changed the result shows.
+
+The previous pipeline keeps the kiss-icp settings it had (PREVIOUS_KISS); `--set FIELD=VALUE` changes
+the current one's SlamConfig (e.g. kiss_voxel_size=1.2), validated: a bad value is one "error: " line
+and exit 2. ORCHNET_KISS_CACHE is ignored (unset for the run).
 """
 
 from __future__ import annotations
@@ -16,10 +21,35 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+#: the kiss-icp settings of the previous pipeline (the SlamConfig defaults when it was replaced)
+PREVIOUS_KISS = {"max_range": 30.0, "min_range": 1.0, "voxel_size": 1.0, "max_iterations": 50, "deskew": True}
+
+
+def parse_settings(items: list[str]) -> dict:
+    """`FIELD=VALUE` strings -> validated SlamConfig fields (ConfigError naming the bad one)."""
+    from pydantic import ValidationError
+
+    from orchnet.errors import ConfigError
+    from orchnet.settings.slam import SlamConfig
+
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in SlamConfig.model_fields:
+            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE with a field of SlamConfig (e.g. kiss_voxel_size)")
+        out[key] = value
+    try:
+        return SlamConfig(**out).model_dump(include=set(out))
+    except ValidationError as err:
+        first = err.errors()[0]
+        key = str(first["loc"][0])
+        raise ConfigError(f"--set {key}={out.get(key)!r}: {first['msg']}") from None
 
 
 def place_frames_before(dataset: Path, sweeps: int | None) -> int | None:
@@ -47,6 +77,7 @@ def previous(dataset: Path, frames: int | None, odometry: str) -> dict:
     from orchnet.slam.run import loop_metrics
 
     cfg = SlamConfig(odometry=odometry)
+    kp = PREVIOUS_KISS
     st = {"load/decode": 0.0, "kiss-icp": 0.0, "detector (describe+search+verify)": 0.0, "pose graph": 0.0}
     t0 = time.perf_counter()
     place = load_sequence(dataset)
@@ -60,8 +91,8 @@ def previous(dataset: Path, frames: int | None, odometry: str) -> dict:
 
     period = 1.0 / float(full.meta.get("scan_rate_hz", 10.0) or 10.0)
     k = KISSConfig()
-    k.data.max_range, k.data.min_range, k.data.deskew = cfg.kiss_max_range, cfg.kiss_min_range, cfg.kiss_deskew
-    k.mapping.voxel_size, k.registration.max_num_iterations = cfg.kiss_voxel_size, cfg.kiss_max_iterations
+    k.data.max_range, k.data.min_range, k.data.deskew = kp["max_range"], kp["min_range"], kp["deskew"]
+    k.mapping.voxel_size, k.registration.max_num_iterations = kp["voxel_size"], kp["max_iterations"]
     k.registration.max_num_threads = 1
     kiss = KissICP(k)
     poses = np.empty((n, 4, 4))
@@ -69,7 +100,7 @@ def previous(dataset: Path, frames: int | None, odometry: str) -> dict:
         t = time.perf_counter()
         f = full.scan_fields(i)
         pts = np.stack([f["x"], f["y"], f["z"]], axis=1).astype(np.float64)
-        times = sweep_times(f, period) if cfg.kiss_deskew else np.zeros(0)
+        times = sweep_times(f, period) if kp["deskew"] else np.zeros(0)
         st["load/decode"] += time.perf_counter() - t
         t = time.perf_counter()
         kiss.register_frame(pts, times)
@@ -99,6 +130,7 @@ def previous(dataset: Path, frames: int | None, odometry: str) -> dict:
     wall = time.perf_counter() - t0
     return {
         "impl": f"previous (serial, torch {torch.get_num_threads()} threads)",
+        "sweeps_per_s_run_slam": None,
         "sweeps": n,
         "frames": len(place),
         "wall_s": wall,
@@ -112,13 +144,18 @@ def previous(dataset: Path, frames: int | None, odometry: str) -> dict:
     }
 
 
-def current(dataset: Path, frames: int | None, odometry: str, wheel: Path | None, threads: int = 2) -> dict:
+def current(
+    dataset: Path, frames: int | None, odometry: str, wheel: Path | None, threads: int = 2, settings: dict | None = None
+) -> dict:
+    import orchnet.slam.run as run
     from orchnet.settings.slam import SlamConfig
-    from orchnet.slam.run import run_slam
+    from orchnet.slam.stream import kiss_settings
 
+    # every kiss_* setting to the worker (run.kiss_settings passes only the first five)
+    run.kiss_settings = kiss_settings
     t0 = time.perf_counter()
-    cfg = SlamConfig(odometry=odometry, kiss_threads=threads)
-    res = run_slam(dataset, cfg=cfg, max_frames=frames, wheel=wheel)
+    cfg = SlamConfig(odometry=odometry, kiss_threads=threads, **(settings or {}))
+    res = run.run_slam(dataset, cfg=cfg, max_frames=frames, wheel=wheel)
     wall = time.perf_counter() - t0
     m, t = res.metrics, res.metrics["timings_s"]
     st = {
@@ -131,8 +168,10 @@ def current(dataset: Path, frames: int | None, odometry: str, wheel: Path | None
         "pose graph": t.get("graph_s", 0),
         "waiting for kiss-icp poses": t.get("odometry_wait_s", 0),
     }
+    changed = "".join(f", {k}={v}" for k, v in (settings or {}).items())
     return {
-        "impl": f"current (streamed, {odometry}, kiss-icp {threads} threads)",
+        "impl": f"current (streamed, {odometry}, kiss-icp {threads} threads{changed})",
+        "sweeps_per_s_run_slam": m["sweeps_per_s"],
         "sweeps": m["sweeps"],
         "frames": m["frames"],
         "wall_s": wall,
@@ -148,8 +187,11 @@ def show(r: dict) -> None:
     print("|---|---:|---:|")
     for k, v in r["stages_s"].items():
         print(f"| {k} | {v:.1f} | {100 * v / r['wall_s']:.0f} % |")
+    own = r.get("sweeps_per_s_run_slam")
     print(
-        f"sweeps/s {r['sweeps'] / r['wall_s']:.2f}; ATE odometry {r['ate_odometry_m']:.3f} m, SLAM "
+        f"sweeps/s {r['sweeps'] / r['wall_s']:.2f}"
+        + (f" (orchnet slam --json sweeps_per_s {own:.2f})" if own is not None else "")
+        + f"; ATE odometry {r['ate_odometry_m']:.3f} m, SLAM "
         f"{r['ate_slam_m']:.3f} m of {r['path_length_m']:.0f} m; loops offered {r['loops_offered']}, accepted "
         f"{r['loops_accepted']}, wrong {r['loops_wrong']}",
         flush=True,
@@ -164,8 +206,20 @@ def main() -> None:
     ap.add_argument("--wheel", type=Path, default=None, help="wheel_odometry.txt for kiss+wheel")
     ap.add_argument("--kiss-threads", type=int, nargs="+", default=[2], help="one current run per value")
     ap.add_argument("--no-previous", action="store_true", help="only the current pipeline")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a SlamConfig field, repeatable")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
+    from orchnet.errors import OrchnetError
+
+    try:
+        settings = parse_settings(args.set)
+        if not (args.dataset / "meta.yaml").is_file():
+            from orchnet.errors import DataError
+
+            raise DataError(f"{args.dataset}: not a dataset folder (expected meta.yaml and scans/)")
+    except OrchnetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
     os.environ.pop("ORCHNET_KISS_CACHE", None)
     frames = place_frames_before(args.dataset, args.sweeps or None)
     rows = []
@@ -173,7 +227,7 @@ def main() -> None:
         rows.append(previous(args.dataset, frames, "kiss"))
         show(rows[-1])
     for th in args.kiss_threads:
-        rows.append(current(args.dataset, frames, args.odometry, args.wheel, th))
+        rows.append(current(args.dataset, frames, args.odometry, args.wheel, th, settings))
         show(rows[-1])
     for b in rows[1:] if not args.no_previous else []:
         a = rows[0]

@@ -24,6 +24,22 @@ class SlamConfig(Section):
     kiss_voxel_size: float = Field(1.0, gt=0, description="metres (docs/localize.md#odometry)")
     kiss_max_iterations: int = Field(50, ge=1, description="kiss-icp: ICP iterations per sweep")
     kiss_deskew: bool = Field(True, description="kiss-icp: correct the motion within a sweep from the points' times")
+    kiss_max_points_per_voxel: int = Field(
+        20, ge=1, description="kiss-icp: points kept in each map voxel (the registration's cost grows with it)"
+    )
+    kiss_convergence: float = Field(
+        1e-4, gt=0, description="kiss-icp: ICP stops when an iteration's pose update is below this (metres and radians)"
+    )
+    kiss_initial_threshold_m: float = Field(
+        2.0,
+        gt=0,
+        description="kiss-icp: correspondence threshold, metres, until a prediction error exceeds min_motion",
+    )
+    kiss_min_motion_m: float = Field(
+        0.1,
+        ge=0,
+        description="kiss-icp: metres of prediction error a sweep needs to update the adaptive threshold",
+    )
     kiss_threads: int = Field(
         2, ge=0, description="kiss-icp: registration threads in its worker process (0: one per core)"
     )

@@ -76,6 +76,58 @@ def kiss_frame(fields: np.ndarray, use_time: bool, period: float) -> tuple[np.nd
     return pts, times
 
 
+class SweepFrames:
+    """kiss-icp's input for sweep i of a dataset: (M, 3) float64 points and (M,) times (empty without deskew).
+
+    A native dataset in the compact fixed-point encoding (what the simulator writes) is decoded
+    straight from its records: only x, y, z and time, each rounded to float32 as the general reader
+    (ScanSequence.scan_fields) rounds it, so kiss-icp gets the same numbers as through kiss_frame
+    at a third of the cost. Every other dataset goes through scan_fields and kiss_frame.
+    """
+
+    def __init__(self, seq: Any, deskew: bool) -> None:
+        from orchnet.localize.odometry import sweep_times
+
+        self.seq = seq
+        self.period = 1.0 / float(seq.meta.get("scan_rate_hz", 10.0) or 10.0)
+        self._compact = None
+        if seq.format == "native" and "scan_encoding" in seq.meta:
+            from orchnet.data.native import ScanEncoding
+
+            self._compact = ScanEncoding.from_meta(seq.meta["scan_encoding"], Path(seq.root) / "meta.yaml")
+        self.use_time = bool(deskew) and len(seq) > 0 and len(sweep_times(seq.scan_fields(0), self.period)) > 0
+
+    def __call__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._compact is None:
+            return kiss_frame(self.seq.scan_fields(i), self.use_time, self.period)
+        return self._decode(i)
+
+    def _decode(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        from orchnet.data.native import COMPACT_RECORD
+        from orchnet.data.records import read_records
+
+        if not 0 <= i < len(self.seq):
+            raise IndexError(f"scan index {i} out of range for {len(self.seq)} frames")
+        name = self.seq.scan_names[i]
+        rec = read_records(Path(self.seq.root) / name, COMPACT_RECORD)
+        if len(rec) == 0:
+            raise DataError(f"{Path(self.seq.root) / name}: empty scan (frame {i}): expected at least one point")
+        enc = self._compact
+        pts = np.empty((len(rec), 3), dtype=np.float64)
+        step = np.float32(enc.xyz_step_m)
+        for k, axis in enumerate(("x", "y", "z")):
+            pts[:, k] = np.multiply(rec[axis], step, dtype=np.float32)  # integers are exact in float32
+        if not self.use_time:
+            return pts, np.zeros(0, dtype=np.float64)
+        t = np.multiply(rec["time"], np.float32(enc.time_step_s), dtype=np.float32).astype(np.float64)
+        lo, hi = t.min(), t.max()
+        if hi - lo <= 0:
+            return pts, np.full(len(pts), 0.5)
+        t -= lo
+        t /= max(self.period, 1e-9)
+        return pts, np.clip(t, 0.0, 1.0, out=t)
+
+
 def wheel_delta(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(4, 4) motion from planar pose a to b ((3,) x, y, yaw) in a's frame, as kiss-icp's last_delta."""
     from orchnet.localize.odometry import relative_se2
@@ -88,31 +140,62 @@ def wheel_delta(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return t
 
 
+#: setting of the worker -> SlamConfig field it comes from (kiss_settings; the defaults fill what a caller leaves out)
+KISS_FIELDS = {
+    "max_range": "kiss_max_range",
+    "min_range": "kiss_min_range",
+    "voxel_size": "kiss_voxel_size",
+    "max_iterations": "kiss_max_iterations",
+    "deskew": "kiss_deskew",
+    "max_points_per_voxel": "kiss_max_points_per_voxel",
+    "convergence": "kiss_convergence",
+    "initial_threshold": "kiss_initial_threshold_m",
+    "min_motion": "kiss_min_motion_m",
+}
+
+
+def kiss_settings(cfg: Any = None) -> dict[str, Any]:
+    """Every kiss-icp setting of a SlamConfig (default: SlamConfig()) by the worker's names."""
+    from orchnet.settings.slam import SlamConfig
+
+    cfg = cfg if cfg is not None else SlamConfig()
+    return {key: getattr(cfg, field) for key, field in KISS_FIELDS.items()}
+
+
+def kiss_config(settings: dict[str, Any], use_time: bool, threads: int) -> Any:
+    """kiss-icp's KISSConfig from worker settings (missing keys: SlamConfig's defaults)."""
+    from kiss_icp.config import KISSConfig
+
+    s = {**kiss_settings(), **settings}
+    k = KISSConfig()
+    k.data.max_range = float(s["max_range"])
+    k.data.min_range = float(s["min_range"])
+    k.data.deskew = bool(use_time)
+    k.mapping.voxel_size = float(s["voxel_size"])
+    k.mapping.max_points_per_voxel = int(s["max_points_per_voxel"])
+    k.registration.max_num_iterations = int(s["max_iterations"])
+    k.registration.convergence_criterion = float(s["convergence"])
+    k.registration.max_num_threads = int(threads)
+    k.adaptive_threshold.initial_threshold = float(s["initial_threshold"])
+    k.adaptive_threshold.min_motion_th = float(s["min_motion"])
+    return k
+
+
 def _worker(conn: Any, root: str, n: int, settings: dict[str, Any], wheel: np.ndarray | None, threads: int) -> None:
     """The process body: kiss-icp over sweeps 0..n-1 of the dataset at root; sends ("poses", start, (B, 4, 4))."""
     try:
-        from kiss_icp.config import KISSConfig
         from kiss_icp.kiss_icp import KissICP
 
         from orchnet.data import load_sequence
-        from orchnet.localize.odometry import sweep_times
 
         full = load_sequence(root, frames="all")
-        period = 1.0 / float(full.meta.get("scan_rate_hz", 10.0) or 10.0)
-        use_time = bool(settings["deskew"]) and n > 0 and len(sweep_times(full.scan_fields(0), period)) > 0
-        kcfg = KISSConfig()
-        kcfg.data.max_range = float(settings["max_range"])
-        kcfg.data.min_range = float(settings["min_range"])
-        kcfg.data.deskew = use_time
-        kcfg.mapping.voxel_size = float(settings["voxel_size"])
-        kcfg.registration.max_num_iterations = int(settings["max_iterations"])
-        kcfg.registration.max_num_threads = int(threads)
-        odom = KissICP(kcfg)
+        frames = SweepFrames(full, bool({**kiss_settings(), **settings}["deskew"]) and n > 0)
+        odom = KissICP(kiss_config(settings, frames.use_time, threads))
         t_read = [0.0]
 
         def read(i: int) -> tuple[np.ndarray, np.ndarray]:
             t = time.thread_time()
-            out = kiss_frame(full.scan_fields(i), use_time, period)
+            out = frames(i)
             t_read[0] += time.thread_time() - t
             return out
 
