@@ -33,12 +33,20 @@ accepted pose by at most 0.1 m.
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from orchnet.errors import ConfigError, DataError
+
+if TYPE_CHECKING:
+    from orchnet.loops.workers import RegistrationPool
+
+#: PreparedScan.key: unique within this process (a worker caches a scan's structures under it)
+_keys = itertools.count()
 
 
 def _small_gicp():
@@ -72,11 +80,16 @@ def yaw_matrix(yaw: float) -> np.ndarray:
 
 @dataclass
 class PreparedScan:
-    """A scan ready for verification: voxel centres (n, 3) float32 in the sensor frame and its Scan Context grid."""
+    """A scan ready for verification: voxel centres (n, 3) float32 in the sensor frame and its Scan Context grid.
+
+    `key` names the scan to registration workers (orchnet.loops.workers); the arrays are not changed after
+    construction (a worker holds a copy).
+    """
 
     cloud: np.ndarray
     grid: np.ndarray
     _gicp: Any = field(default=None, repr=False, compare=False)
+    key: int = field(default_factory=lambda: next(_keys), repr=False, compare=False)
 
 
 @dataclass
@@ -113,6 +126,8 @@ class Verifier:
         reject_below: float = 0.5,
         convergence_deg: float = 0.5,
         convergence_m: float = 0.01,
+        workers: int = 0,
+        worker_cache: int = 2048,
     ) -> None:
         if voxel <= 0 or max_range <= 0 or inlier_radius <= 0 or coarse_voxel <= 0:
             raise ConfigError(
@@ -128,6 +143,8 @@ class Verifier:
                 f"Verifier: convergence_deg={convergence_deg}, convergence_m={convergence_m}: expected a positive "
                 "rotation (degrees) and translation (metres) step below which GICP stops"
             )
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+            raise ConfigError(f"Verifier: workers={workers!r}: expected a whole number of extra processes >= 0")
         if yaw_seeds < 0:
             raise ConfigError(f"Verifier: yaw_seeds={yaw_seeds}: expected >= 0 extra seeds")
         if registration not in ("ICP", "PLANE_ICP", "GICP"):
@@ -145,6 +162,9 @@ class Verifier:
         self.reject_below = float(reject_below)
         self.convergence_deg, self.convergence_m = float(convergence_deg), float(convergence_m)
         self.sc = ScanContext(rings=rings, sectors=sectors, max_radius=self.max_range, candidates=1)
+        #: extra registration processes (0: everything in this process); not a setting of the results
+        self.workers, self.worker_cache = int(workers), int(worker_cache)
+        self._pool: RegistrationPool | None = None
         _small_gicp()
 
     def params(self) -> dict[str, Any]:
@@ -172,6 +192,30 @@ class Verifier:
             "convergence_m": self.convergence_m,
         }
 
+    # ---- worker processes --------------------------------------------------------------------
+    @property
+    def pool(self) -> RegistrationPool | None:
+        """The registration workers (started on first use when workers > 0; None when off or closed)."""
+        if self.workers > 0 and self._pool is None:
+            from orchnet.loops.workers import RegistrationPool
+
+            self._pool = RegistrationPool(self.params(), workers=self.workers, cache=self.worker_cache)
+        if self._pool is not None and not self._pool.alive:
+            return None
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the registration workers, if any (later calls run in this process)."""
+        if self._pool is not None:
+            self._pool.close()
+        self.workers = 0
+
+    def __enter__(self) -> Verifier:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     # ---- per scan ---------------------------------------------------------------------------
     def prepare(self, points: np.ndarray) -> PreparedScan:
         """Crop a raw (M, >=3) scan to `max_range` metres (horizontal), voxel-downsample it and grid it."""
@@ -187,7 +231,11 @@ class Verifier:
         cloud = np.asarray(down.points())[:, :3].astype(np.float32)
         if len(cloud) < 10:
             raise DataError(f"verification: only {len(cloud)} voxels above the ground within {self.max_range:g} m")
-        return PreparedScan(cloud=cloud, grid=grid)
+        scan = PreparedScan(cloud=cloud, grid=grid)
+        pool = self.pool
+        if pool is not None:
+            pool.push(scan)  # the workers build its structures while the caller goes on
+        return scan
 
     def from_stored(self, cloud: np.ndarray, grid: np.ndarray) -> PreparedScan:
         """A PreparedScan from arrays saved with a database."""
@@ -275,6 +323,30 @@ class Verifier:
         assert best is not None
         return best
 
-    def register_many(self, query: PreparedScan, matches: list[PreparedScan]) -> list[Verification]:
-        """register(query, m) for every m, in order (one call per query scan, for callers with a top-k list)."""
-        return [self.register(query, m) for m in matches]
+    def refine(
+        self, query: PreparedScan, match: PreparedScan, init: np.ndarray, coarse: bool = False
+    ) -> tuple[float, np.ndarray]:
+        """(fitness, T_match_query) of a registration started at `init` (4x4): the fine stage, after the
+        coarse one when `coarse` (no early rejection; e.g. the aliasing tests' lane-shifted seeds)."""
+        t = np.asarray(init, dtype=np.float64)
+        for stage in ("coarse", "fine") if coarse else ("fine",):
+            t = self.align(query, match, t, stage)
+        t = np.array(t, dtype=np.float64)
+        return self.fitness(query, match, t), t
+
+    def register_many(self, query: PreparedScan, matches: Sequence[PreparedScan]) -> list[Verification]:
+        """register(query, m) for every m, in order (one call per query scan, for callers with a top-k list);
+        shared with the worker processes when `workers` > 0, with the same results."""
+        pool = self.pool
+        if pool is None:
+            return [self.register(query, m) for m in matches]
+        return pool.run(self, query, [("register", m) for m in matches])
+
+    def refine_many(
+        self, query: PreparedScan, match: PreparedScan, inits: Sequence[np.ndarray], coarse: bool = False
+    ) -> list[tuple[float, np.ndarray]]:
+        """refine(query, match, init, coarse) for every init, in order; shared with the workers like register_many."""
+        pool = self.pool
+        if pool is None:
+            return [self.refine(query, match, t, coarse) for t in inits]
+        return pool.run(self, query, [("refine", match, np.asarray(t, dtype=np.float64), coarse) for t in inits])
