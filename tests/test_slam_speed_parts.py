@@ -117,12 +117,17 @@ def test_kiss_settings_cover_every_kiss_setting_and_reach_kiss_icp():
 
 
 @pytest.mark.parametrize(
-    "setting",
-    ["kiss_max_points_per_voxel=0", "kiss_min_motion_m=-1", "kiss_voxel=1"],
+    ("script", "setting"),
+    [
+        ("slam_speed.py", "kiss_max_points_per_voxel=0"),
+        ("slam_speed.py", "kiss_min_motion_m=-1"),
+        ("slam_speed.py", "kiss_voxel=1"),
+        ("kiss_profile.py", "kiss_convergence=0"),
+    ],
 )
-def test_speed_benchmark_refuses_bad_settings_in_one_line(tmp_path, setting):
+def test_speed_benchmarks_refuse_bad_settings_in_one_line(tmp_path, script, setting):
     proc = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "slam_speed.py"), str(tmp_path), "--set", setting],
+        [sys.executable, str(REPO / "benchmarks" / script), str(tmp_path), "--set", setting],
         capture_output=True,
         text=True,
         timeout=120,
