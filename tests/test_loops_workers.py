@@ -158,3 +158,21 @@ def test_a_detector_with_a_worker_decides_as_in_process(scans):
             seen += [c.accepted for c in cb]
         # lists of one candidate run in-process without the pool
         assert 0 < v.pool.worker_tasks + v.pool.caller_tasks <= len(seen) and any(seen)
+
+
+def test_ctrl_c_during_a_job_closes_the_pool(scans, monkeypatch):
+    import orchnet.loops.workers as workers
+    from orchnet.loops.verify import Verifier
+
+    v = Verifier(workers=1)
+    prep = [v.prepare(scans.scan(j)) for j in (40, 41, 39, 100)]
+    pool = v.pool
+    proc = pool._workers[0].proc
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(workers, "run_task", interrupted)  # this process's share only; the worker is unchanged
+    with pytest.raises(KeyboardInterrupt):
+        v.register_many(prep[0], prep[1:])
+    assert not pool.alive and not proc.is_alive() and proc.exitcode is not None  # reaped, no zombie
