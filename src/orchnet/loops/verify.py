@@ -29,6 +29,12 @@ top-5 pairs ran to the iteration limit while creeping along the row by millimetr
 pairs (autumn and summer, all accepted ones included) the looser steps cut the GICP iterations by 40 %
 (1.6x less registration time), changed no decision and moved the fitness by at most 0.014 and an
 accepted pose by at most 0.1 m.
+
+Worker processes (`workers`, default 0): small_gicp holds the GIL while it aligns, so a second core
+is used through processes (orchnet.loops.workers): `register_many` and `refine_many` share their
+registrations with them, with the same results as in-process; every prepared scan is pushed to
+them at once so they build its structures while the caller goes on. Not a setting of the results,
+so not in params(): a verifier built from saved params runs in-process until `workers` is set.
 """
 
 from __future__ import annotations
