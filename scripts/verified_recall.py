@@ -159,7 +159,9 @@ def near(args: argparse.Namespace) -> None:
     That depends on the online state, so the replay looks the registration up here: for each
     query, the database frames (outside the window) within --near-m of its true position, every
     --stride-th of them, each registered (coarse + fine) from the true relative pose moved by
-    NEAR_SEED_ERROR (a prediction that is not exact).
+    NEAR_SEED_ERROR (a prediction that is not exact). With --requests (a JSON list of
+    {"query", "frame", "seed"} that `score --missing` wrote: proposals the replay found no
+    registration for) exactly those pairs are registered, from the detector's own seeds.
     """
     from orchnet.data import load_sequence
     from orchnet.groundtruth import dataset_gt_settings
@@ -176,6 +178,11 @@ def near(args: argparse.Namespace) -> None:
     err = yaw_matrix(NEAR_SEED_ERROR[2])
     err[:2, 3] = NEAR_SEED_ERROR[:2]
     db_xy = db.poses[:, :2, 3]
+    requests: dict[int, list] = {}
+    if args.requests is not None:
+        for item in json.loads(args.requests.read_text()):
+            requests.setdefault(int(item["query"]), []).append((int(item["frame"]), np.asarray(item["seed"])))
+        frames = np.array(sorted(requests), dtype=np.int64)
     rows_idx, rows_fit, rows_pose = [], [], []
     cache: dict[int, object] = {}
     t0 = time.perf_counter()
@@ -183,13 +190,18 @@ def near(args: argparse.Namespace) -> None:
     for r, j in enumerate(frames):
         end = len(db) if args.map else max(0, int(j) - window)
         d = np.linalg.norm(db_xy[:end] - seq.poses[j, :2, 3], axis=1)
-        cand = np.flatnonzero(d <= args.near_m)[:: args.stride]
+        if requests:
+            pairs = requests[int(j)]
+        else:
+            pairs = [
+                (int(m), np.linalg.inv(db.poses[m]) @ seq.poses[j] @ err) for m in np.flatnonzero(d <= args.near_m)
+            ]
+            pairs = pairs[:: args.stride]
         q = ver.prepare(seq.scan(int(j)))
         idx, fit, pose = [], [], []
-        for m in cand:
+        for m, seed in pairs:
             if int(m) not in cache:
                 cache[int(m)] = ver.prepare(db.scan(int(m)))
-            seed = np.linalg.inv(db.poses[m]) @ seq.poses[j] @ err
             f, t = register_from(ver, q, cache[int(m)], seed, coarse=True)
             idx.append(int(m))
             fit.append(f)
@@ -217,8 +229,9 @@ def near(args: argparse.Namespace) -> None:
         "dataset": str(args.dataset),
         "map": None if args.map is None else str(args.map),
         "near_m": args.near_m,
-        "stride": args.stride,
-        "seed_error": list(NEAR_SEED_ERROR),
+        "stride": 1 if requests else args.stride,
+        "seed_error": None if requests else list(NEAR_SEED_ERROR),
+        "requests": bool(requests),
         "verifier": ver.params(),
         "registrations": n_reg,
         "seconds": time.perf_counter() - t0,
@@ -330,18 +343,25 @@ def load_near(paths: list[Path], z: dict) -> dict[int, tuple[np.ndarray, np.ndar
             )
         for r, j in enumerate(n["frames"]):
             keep = n["near_idx"][r] >= 0
-            out[int(j)] = (n["near_idx"][r][keep], n["near_fit"][r][keep], n["near_pose"][r][keep])
-        out.setdefault("stride", int(info["stride"]))  # type: ignore[call-overload]
+            new = (n["near_idx"][r][keep], n["near_fit"][r][keep], n["near_pose"][r][keep])
+            if int(j) in out:  # requests registered later come first (exact frames from the detector's seeds)
+                new = tuple(np.concatenate([a, b]) for a, b in zip(new, out[int(j)]))
+            out[int(j)] = new
+        if not info.get("requests"):
+            out["stride"] = int(info["stride"])  # type: ignore[index]
+    out.setdefault("stride", 1)  # type: ignore[call-overload]
     return out
 
 
 def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "none", near: dict | None = None) -> dict:
     """The detector's accepted loops over the dump: {"loops": [(query, match, pose)], "reasons": Counter}.
 
-    With `near` (load_near) the odometry's proposals are looked up there: the database frame
-    nearest the predicted position (the detector's choice) is replaced by the registered near
-    frame closest to it in frame index (at most stride // 2 + 1 frames apart), else it is counted
-    as "(proposal not registered)".
+    With `near` (load_near) the proposals (the database frame nearest the position the odometry
+    predicts, the frame an open sequence predicts) are looked up there: the frame the detector
+    would register is replaced by the registered near frame closest to it in frame index (at most
+    stride // 2 + 1 frames apart), else it is counted as "(proposal not registered)". The near
+    registrations start from the true relative pose moved by NEAR_SEED_ERROR, the detector's from
+    the predicted one.
     """
     from orchnet.loops.aliasing import AliasingFilter, AliasingSettings, Alternative, registration_reason
     from orchnet.loops.detector import LoopCandidate
@@ -356,7 +376,7 @@ def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "no
     db_poses = z["db_poses"] if odometry != "none" else None
     if odometry == "drift" and not z["cross"]:
         db_poses = q_poses  # one run: the database poses are the same odometry
-    loops, reasons, kept = [], Counter(), {}
+    loops, reasons, kept, missing = [], Counter(), {}, []
     for r, j in enumerate(z["frames"]):
         cands = []
         for c, m in enumerate(z["idx"][r]):
@@ -383,23 +403,34 @@ def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "no
             def match_pose(m):
                 return None if db_poses is None else db_poses[m]
 
-            def propose(predicted, exclude, j=int(j), r=r):
-                if near is None or db_poses is None:
+            def propose(predicted, exclude, frame=None, seed=None, j=int(j)):
+                if near is None:
                     return []
-                end = len(db_poses) if z["cross"] else max(0, j - int(z["info"]["window"]))
-                gap = np.linalg.norm(db_poses[:end, :3, 3] - predicted[:3, 3], axis=1)
+                end = len(z["db_desc"]) if z["cross"] else max(0, j - int(z["info"]["window"]))
+                if predicted is None:  # the frame an open sequence predicts
+                    if frame is None or not 0 <= frame < end or frame in exclude:
+                        return []
+                    gap = np.full(end, np.inf)
+                    gap[frame] = 0.0
+                elif db_poses is None:
+                    return []
+                else:
+                    gap = np.linalg.norm(db_poses[:end, :3, 3] - predicted[:3, 3], axis=1)
                 out, taken = [], 0
                 idx, fit, pose = near.get(j, (np.zeros(0, int), None, None))
                 for m in np.argsort(gap, kind="stable"):
-                    if taken >= filt.settings.odometry_proposals or not gap[m] <= filt.settings.proposal_m:
+                    n_max = 1 if predicted is None else filt.settings.odometry_proposals
+                    if taken >= n_max or not gap[m] <= filt.settings.proposal_m:
                         break
                     if int(m) in exclude:
                         continue
                     taken += 1  # the detector registers this frame; the replay looks it up
                     if len(idx) == 0 or np.min(np.abs(idx - m)) > near["stride"] // 2 + 1:
                         reasons["(proposal not registered)"] += 1
+                        live = seed if predicted is None else np.linalg.inv(db_poses[m]) @ predicted
+                        missing.append({"query": j, "frame": int(m), "seed": np.asarray(live).tolist()})
                         continue
-                    c = int(np.argmin(np.abs(idx - m)))
+                    c = int(np.argmin(np.abs(idx - m)))  # the first of equals: an exact request
                     f, t, mm = float(fit[c]), pose[c], int(idx[c])
                     if mm in exclude or mm in {o.match for o in out}:
                         continue
@@ -416,7 +447,7 @@ def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "no
         reasons["(late confirmations)"] += sum(c.confirmed_at is not None for c in ok)
         loops += [(c.query, c.match, c.relative_pose) for c in ok]
         kept[int(j)] = cands
-    return {"loops": loops, "reasons": reasons, "candidates": kept}
+    return {"loops": loops, "reasons": reasons, "candidates": kept, "missing": missing}
 
 
 def lost(z: dict, gt, rep: dict) -> dict:
@@ -539,6 +570,8 @@ def score_cmd(args: argparse.Namespace) -> None:
     for name, a in (("plain", None), ("aliasing", alias)):
         rep = replay(z, thr0, a, args.odometry, near)
         out[name] = {**score(z, gt, rep["loops"]), "reasons": dict(rep["reasons"]), "lost": lost(z, gt, rep)}
+        if a is not None and args.missing:
+            args.missing.write_text(json.dumps(rep["missing"]) + "\n")
     out["aliasing_settings"] = alias
     out["odometry"] = args.odometry
     thresholds = [] if args.no_curve else args.thresholds or [round(t, 2) for t in np.arange(0.6, 0.951, 0.05)]
@@ -594,6 +627,7 @@ def main() -> None:
     n.add_argument("--stride", type=int, default=2, help="every stride-th of them")
     n.add_argument("--start", type=int, default=0)
     n.add_argument("--stop", type=int, default=None)
+    n.add_argument("--requests", type=Path, default=None, help="register only these pairs (score --missing)")
     n.add_argument("--dump", type=Path, required=True)
     s = sub.add_parser("score", help="score saved registrations with and without the aliasing tests")
     s.add_argument("--dump", type=Path, nargs="+", required=True)
@@ -604,6 +638,7 @@ def main() -> None:
     s.add_argument("--top-k", type=int, default=None, help="score the first k candidates of the dumps' lists")
     s.add_argument("--range", type=int, nargs=2, metavar=("START", "STOP"), help="score only these query frames")
     s.add_argument("--near", type=Path, nargs="*", default=[], help="`near` dumps: the odometry's proposals")
+    s.add_argument("--missing", type=Path, help="write the proposals no near dump registered (for near --requests)")
     s.add_argument("--no-curve", action="store_true", help="skip the precision-recall curve (faster)")
     s.add_argument("--json", type=Path)
     s.add_argument("--plot", type=Path, help="precision-recall curve over the fitness threshold (PNG)")
@@ -649,6 +684,7 @@ def main() -> None:
                     top_k=None,
                     near=[],
                     no_curve=False,
+                    missing=None,
                 )
             )
         return

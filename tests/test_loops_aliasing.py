@@ -234,6 +234,48 @@ def test_an_open_sequence_accepts_the_next_continuing_query_without_waiting():
     assert f.step(16, None, [c], _none, _no_pose) == [] and c.reason.startswith("sequence")
 
 
+def test_an_open_sequence_proposes_the_frame_it_predicts():
+    from orchnet.loops.aliasing import Alternative
+    from orchnet.loops.detector import LoopCandidate
+
+    asked = []
+    alias = [Alternative(0.89, _shift(y=SPACING), "lane+1")]  # look-alike lanes: the lane over fits as well
+
+    def propose(predicted, exclude, frame=None, seed=None):
+        asked.append((predicted, frame, None if seed is None else seed.copy()))
+        if predicted is not None:
+            return []
+        return [LoopCandidate(0, frame, 2.0, 0.86, seed @ _shift(x=0.1), accepted=True, reason=None)]
+
+    seq = {
+        "sequence_length": 3,
+        "sequence_gap": 0,
+        "sequence_frames": 3,
+        "sequence_open": 5,
+        "late_confirmations": True,
+    }
+    for on in (True, False):
+        asked.clear()
+        f = _filter(**seq, sequence_proposals=on)
+        for q in range(10, 13):  # matches run backwards, 2 frames per query: a lane driven the other way, faster
+            f.step(q, None, [_cand(q, 200 - 2 * (q - 10), 0.9, t=_shift(x=0.05 * q))], _none, _no_pose, propose)
+        assert asked == []  # nothing open before the sequence is confirmed (at query 12)
+        out = f.step(13, None, [], lambda _: alias, _no_pose, propose)
+        if not on:
+            assert out == [] and asked == []
+            continue
+        ((predicted, frame, seed),) = asked
+        assert predicted is None and frame == 194 and np.allclose(seed, _shift(x=0.05 * 12))
+        (c,) = out
+        assert c.source == "sequence" and c.match == 194 and "registered in its lane" in c.reason
+        assert "continues the sequence accepted at query 12" in c.reason
+        # registered far from the sequence's pose: an ordinary candidate, its lane shifts count again
+        f.step(14, None, [], _none, _no_pose, lambda *a, **k: [])
+        far = [LoopCandidate(15, 190, 2.0, 0.9, _shift(x=3.0), accepted=True, reason=None)]
+        assert f.step(15, None, [], lambda _: alias, _no_pose, lambda *a, far=far, **k: far) == []
+        assert far[0].reason.startswith("lane_alias")
+
+
 def _lane_world():
     """Database frames 100..129 along lane 0 (x = 0.3 m steps) and an odometry frame offset 2 m in x."""
     db = {m: _shift(x=0.3 * (m - 100)) for m in range(100, 130)}
@@ -592,6 +634,10 @@ def test_replay_looks_up_the_odometry_proposals_in_the_near_dump():
     (prop,) = [c for c in rep["candidates"][11] if c.source == "odometry"]
     assert prop.fitness == 0.85 and "agrees with the odometry" in prop.reason
     assert rep["reasons"]["(proposal not registered)"] == 1  # frame 12: no near registrations at all
+    # ... which the replay lists with the detector's seed (frame 12 predicted where frame 2 was), for near --requests
+    ((miss,),) = [rep["missing"]]
+    assert (miss["query"], miss["frame"]) == (12, 2)
+    np.testing.assert_allclose(miss["seed"], np.eye(4), atol=1e-9)
     # without the near dump (or without poses) nothing is proposed
     assert [(q, m) for q, m, _ in vr.replay(z, 0.8, settings, "truth", None)["loops"]] == [(10, 0)]
     assert [(q, m) for q, m, _ in vr.replay(z, 0.8, settings, "none", near)["loops"]] == [(10, 0)]

@@ -123,6 +123,7 @@ class AliasingSettings:
     sequence_open: int = 10
     odometry_overrule: bool = True
     odometry_proposals: int = 1
+    sequence_proposals: bool = True
     proposal_m: float = 1.0
     support_fitness: float | None = None
 
@@ -148,6 +149,7 @@ class AliasingSettings:
             "sequence_open": (_whole(self.sequence_open, 0), "a whole number of queries >= 0 (0: off)"),
             "odometry_overrule": (isinstance(self.odometry_overrule, bool), "true or false"),
             "odometry_proposals": (_whole(self.odometry_proposals, 0), "a whole number of frames >= 0 (0: off)"),
+            "sequence_proposals": (isinstance(self.sequence_proposals, bool), "true or false"),
             "proposal_m": (_real(self.proposal_m, 0.0, strict=True), "metres > 0"),
             "support_fitness": (
                 self.support_fitness is None or (_real(self.support_fitness, 0.0) and self.support_fitness <= 1.0),
@@ -297,12 +299,16 @@ class _Reference:
     tolerance: float  # metres, < half a row spacing
 
 
-#: a candidate proposed by the odometry gets this `source` (the descriptor's top-k: "descriptor")
+#: a candidate proposed by the odometry gets this `source` (the descriptor's top-k: "descriptor"),
+#: one proposed by an open sequence SEQUENCE_SOURCE
 ODOMETRY_SOURCE = "odometry"
+SEQUENCE_SOURCE = "sequence"
 
 #: propose(predicted, exclude) -> registered candidates of the database frames nearest `predicted`
-#: (4x4, the query's pose in the map frame), none of them in `exclude` (the top-k matches)
-Proposer = Callable[[np.ndarray, set], list["LoopCandidate"]]
+#: (4x4, the query's pose in the map frame), none of them in `exclude` (the matches so far);
+#: propose(None, exclude, frame=m, seed=T) -> database frame m registered from T_match_query = T
+#: (empty when m is no database frame)
+Proposer = Callable[..., list["LoopCandidate"]]
 
 
 class AliasingFilter:
@@ -324,6 +330,8 @@ class AliasingFilter:
         self._last_pose: np.ndarray | None = None
         self._path = 0.0
         self._open: tuple[int, int] | None = None  # (query, match) of the latest accepted loop
+        self._open_pose: np.ndarray | None = None  # its T_match_query
+        self._rate: float | None = None  # match frames per query of the sequence it continued
         self._anchor: _Evidence | None = None  # the latest accepted loop with an offset
 
     def reset(self) -> None:
@@ -377,16 +385,46 @@ class AliasingFilter:
             for c in propose(ref.predicted, {c.match for c in candidates}):
                 c.source = ODOMETRY_SOURCE
                 candidates.append(c)
+        frame = self._sequence_frame(query)
+        if frame is not None and propose is not None and frame not in {c.match for c in candidates}:
+            for c in propose(None, {c.match for c in candidates}, frame=frame, seed=self._open_pose):
+                c.source = SEQUENCE_SOURCE
+                candidates.append(c)
         evidence: list[_Evidence] = []
         out = self._decide(
             query, query_pose, path, candidates, alternatives, match_pose, evidence, ref, max_translation
         )
-        self._recent.append(evidence[0] if evidence else None)
         if out:
-            self._open = (query, out[0].match)
+            self._remember(query, out)
             if evidence and evidence[0].offset is not None:
                 self._anchor = evidence[0]
+        self._recent.append(evidence[0] if evidence else None)
         return out
+
+    def _sequence_frame(self, query: int) -> int | None:
+        """The database frame an open sequence predicts for `query` (setting sequence_proposals), else None."""
+        s = self.settings
+        if not s.sequence_proposals or self._open is None or self._rate is None or s.sequence_length <= 1:
+            return None
+        dq = query - self._open[0]
+        if not 0 < dq <= s.sequence_open:
+            return None
+        frame = int(round(self._open[1] + self._rate * dq))
+        return frame if frame >= 0 else None
+
+    def _remember(self, query: int, out: list[LoopCandidate]) -> None:
+        """The accepted loop opens (or continues) a sequence: its match, pose and frames per query."""
+        s, best = self.settings, out[0]
+        earlier = [(c.query, c.match) for c in out[1:]]  # the late confirmations
+        earlier += [(e.query, e.match) for e in self._recent if e is not None and e.candidate and e.candidate.accepted]
+        if self._open is not None and 0 < query - self._open[0] <= s.sequence_open:
+            earlier.append(self._open)
+        earlier = [(q, m) for q, m in earlier if q < query and abs(best.match - m) <= s.sequence_frames * (query - q)]
+        self._rate = None
+        if earlier:
+            q, m = max(earlier)
+            self._rate = (best.match - m) / (query - q)
+        self._open, self._open_pose = (query, best.match), best.relative_pose
 
     @staticmethod
     def _map_position(
@@ -469,8 +507,17 @@ class AliasingFilter:
         #    over (its tolerance is below half a row spacing): the alternatives that disagree with
         #    the odometry are overruled and its lane shifts are not registered
         overrule = agrees[id(best)]
+        # a frame an open sequence proposed, registered within proposal_m of the sequence's latest
+        # pose, stays in that sequence's lane: its lane shifts are not registered either
+        in_lane = (
+            best.source == SEQUENCE_SOURCE
+            and cont[id(best)]
+            and self._open_pose is not None
+            and best.relative_pose is not None
+            and float(np.linalg.norm(best.relative_pose[:3, 3] - self._open_pose[:3, 3])) <= s.proposal_m
+        )
         others = self._topk_alternatives(best, candidates, match_pose)
-        alts = [] if overrule else alternatives(best)
+        alts = [] if overrule or in_lane else alternatives(best)
         alts = [a for a in alts if not _same_pose(a.relative_pose, best.relative_pose, s.same_pose_m)]
         overruled = 0
         if overrule:
@@ -500,6 +547,8 @@ class AliasingFilter:
         margin_note = "no alternative" if best_alt is None else f"margin {lead(best_alt):.3f}"
         if overrule:
             margin_note += f", lane shifts and {overruled} other candidates overruled by the odometry"
+        elif in_lane:
+            margin_note += ", proposed by the open sequence and registered in its lane (no lane shifts)"
         # 2. odometry consistency
         ev = _Evidence(query=query, match=best.match, offset=None, path=path, candidate=best)
         p_m = match_pose(best.match)

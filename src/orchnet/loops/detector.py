@@ -293,8 +293,9 @@ class LoopDetector:
         self._queries = 0  # add(mode="query") calls so far: the query's frame number
         #: every candidate of the last add() call's descriptor search, accepted or not, each with its reason
         self.last_candidates: list[LoopCandidate] = []
-        #: the database frames the odometry proposed in the last add() call (aliasing setting
-        #: odometry_proposals), registered, each with its reason; source "odometry"
+        #: the database frames the odometry or an open sequence proposed in the last add() call
+        #: (aliasing settings odometry_proposals, sequence_proposals), registered, each with its
+        #: reason; source "odometry" or "sequence"
         self.last_proposals: list[LoopCandidate] = []
         self._index = make_index(index, self.dim, **self.index_params)
         self._desc = np.empty((1024, self.dim), dtype=np.float32)
@@ -529,29 +530,35 @@ class LoopDetector:
         def match_pose(m: int) -> np.ndarray | None:
             return self._poses[m]
 
-        def propose(predicted: np.ndarray, exclude: set) -> list[LoopCandidate]:
-            # the stored frames nearest the predicted position, registered from the predicted pose
-            s = self.aliasing
+        def register(m: int, seed: np.ndarray) -> LoopCandidate:
+            self._touch(m)
+            fit, rel = register_from(v, query, self._scans[m], seed, coarse=True)
+            dist = float(np.linalg.norm(self._desc[m].astype(np.float64) - d.astype(np.float64)))
+            c = LoopCandidate(frame, m, dist, fit, rel)
+            c.reason = registration_reason(fit, float(np.linalg.norm(rel[:3, 3])), v.threshold, v.max_translation)
+            c.accepted = c.reason is None
+            return c
+
+        def propose(
+            predicted: np.ndarray | None, exclude: set, frame: int | None = None, seed: np.ndarray | None = None
+        ) -> list[LoopCandidate]:
+            # a frame an open sequence predicts, registered from its latest pose
+            if predicted is None:
+                ok = frame is not None and 0 <= frame < end and self._scans[frame] is not None
+                return [register(int(frame), seed)] if ok and frame not in exclude else []
+            # the stored frames nearest the position the odometry predicts, registered from that pose
             if end <= 0:
                 return []
             xyz = np.array([p[:3, 3] for p in self._poses[:end]])
             gap = np.linalg.norm(xyz - predicted[:3, 3], axis=1)
             gap[~np.isfinite(gap)] = np.inf
-            out = []
+            out: list[LoopCandidate] = []
             for m in np.argsort(gap, kind="stable"):
-                if len(out) >= s.odometry_proposals or not gap[m] <= s.proposal_m:
+                if len(out) >= self.aliasing.odometry_proposals or not gap[m] <= self.aliasing.proposal_m:
                     break
-                m = int(m)
-                if m in exclude or self._scans[m] is None:
+                if int(m) in exclude or self._scans[m] is None:
                     continue
-                seed = np.linalg.inv(self._poses[m]) @ predicted
-                self._touch(m)
-                fit, rel = register_from(v, query, self._scans[m], seed, coarse=True)
-                dist = float(np.linalg.norm(self._desc[m].astype(np.float64) - d.astype(np.float64)))
-                c = LoopCandidate(frame, m, dist, fit, rel)
-                c.reason = registration_reason(fit, float(np.linalg.norm(rel[:3, 3])), v.threshold, v.max_translation)
-                c.accepted = c.reason is None
-                out.append(c)
+                out.append(register(int(m), np.linalg.inv(self._poses[m]) @ predicted))
             return out
 
         out = filt.step(frame, pose, cands, alternatives, match_pose, propose, v.max_translation)
