@@ -149,10 +149,7 @@ def current(
 ) -> dict:
     import orchnet.slam.run as run
     from orchnet.settings.slam import SlamConfig
-    from orchnet.slam.stream import kiss_settings
 
-    # every kiss_* setting to the worker (run.kiss_settings passes only the first five)
-    run.kiss_settings = kiss_settings
     t0 = time.perf_counter()
     cfg = SlamConfig(odometry=odometry, kiss_threads=threads, **(settings or {}))
     res = run.run_slam(dataset, cfg=cfg, max_frames=frames, wheel=wheel)

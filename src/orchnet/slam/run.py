@@ -16,6 +16,7 @@ from orchnet.errors import ConfigError
 from orchnet.settings.slam import SlamConfig
 from orchnet.slam.odometry import FrontEnd
 from orchnet.slam.posegraph import LoopEdge, PoseGraph
+from orchnet.slam.stream import kiss_settings
 
 if TYPE_CHECKING:
     from orchnet.slam.detector import GatedDetector
@@ -292,17 +293,6 @@ class _Streamed:
         self.stream.close()
 
 
-def kiss_settings(cfg: SlamConfig) -> dict[str, Any]:
-    """The kiss-icp settings of cfg (what the odometry cache is keyed on)."""
-    return {
-        "max_range": float(cfg.kiss_max_range),
-        "min_range": float(cfg.kiss_min_range),
-        "voxel_size": float(cfg.kiss_voxel_size),
-        "max_iterations": int(cfg.kiss_max_iterations),
-        "deskew": bool(cfg.kiss_deskew),
-    }
-
-
 def _odometry_source(
     path: Path, place: Any, idx: np.ndarray, ref: np.ndarray, cfg: SlamConfig, wheel: str | os.PathLike | None
 ) -> _Odometry:
@@ -318,7 +308,7 @@ def _odometry_source(
     require("kiss_icp", "kiss-icp odometry")
     full, _ = all_sweeps(place)
     n = int(idx[-1]) + 1
-    settings = kiss_settings(cfg)
+    settings = kiss_settings(cfg)  # every kiss_* setting (the odometry cache is keyed on them)
     prior = None
     if cfg.odometry == "kiss+wheel":
         from orchnet.data.wheel import WHEEL_FILE, read_wheel_odometry
