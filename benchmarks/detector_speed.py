@@ -12,7 +12,9 @@ LoopDetector(verify=True, top_k=5), once per pass, in the same process on the sa
   current+worker   the current Verifier with one registration worker process (Verifier(workers=1))
 
 Frames before `--start` are added without searching (prepared and stored only: the database a
-revisit needs, without registering it); the `--frames` frames from `--start` on are timed. Per
+revisit needs, without registering it); the `--frames` frames from `--start` on are timed. The
+passes run in lockstep, each frame fed to every detector in turn (the order rotating), so that a
+change in the machine's load hits every pass alike. Per
 pass it prints the wall time and the CPU time per add() (this process, all threads, plus the
 workers' processes), scans/s and the ratio to the sensor's 10 Hz rate, the share of the wall time
 spent describing, preparing, registering the candidates and registering the lane-shifted
@@ -57,79 +59,136 @@ def cpu_model() -> str:
 
 
 def set_threads(n: int) -> None:
+    """torch's and numba's threads. numba first: launching its threading layer resets the OpenMP thread
+    count torch reads (torch then ran 2 threads in the '1 thread' passes, which under load made a
+    descriptor 50 ms instead of 3)."""
     import numba
     import torch
 
-    torch.set_num_threads(n)
     numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    torch.set_num_threads(n)
+    if torch.get_num_threads() != n:
+        raise SystemExit(f"torch runs {torch.get_num_threads()} threads, expected {n}")
 
 
-def run(scans: list, args: argparse.Namespace, name: str) -> dict:
-    """Stream the scans through a fresh detector; per-add wall/CPU times, shares and the returned loops."""
+class Pass:
+    """One detector of the comparison, fed the same scans as the others, frame by frame."""
+
+    def __init__(self, args: argparse.Namespace, name: str, spent_now: dict) -> None:
+        from orchnet.loops import LoopDetector
+        from orchnet.loops.verify import Verifier
+
+        self.name = name
+        self.ver = Verifier(**PASSES[name])
+        self.det = LoopDetector.from_checkpoint(
+            args.checkpoint, verify=True, top_k=args.top_k, window=args.window, verifier=self.ver
+        )
+        self.spent = {"describe": 0.0, "prepare": 0.0, "register": 0.0, "lanes": 0.0}
+        self.counting = False
+        self.wall: list[float] = []
+        self.cpu: list[float] = []
+        self.loops: list[list] = []
+        self.regs = 0
+        self.worker_cpu = 0.0
+        self.shared = None
+        self._spent_now = spent_now  # the lane-shift timer (a module function) charges the active pass
+
+        def timed(key, fn):
+            def wrapped(*a, **k):
+                t0 = time.perf_counter()
+                try:
+                    return fn(*a, **k)
+                finally:
+                    if self.counting:
+                        self.spent[key] += time.perf_counter() - t0
+
+            return wrapped
+
+        # time the parts by wrapping the detector's collaborators (same calls, same order)
+        self.det._describer = timed("describe", self.det._describer)
+        self.ver.prepare = timed("prepare", self.ver.prepare)
+        self.ver.register_many = timed("register", self.ver.register_many)
+
+    def warm(self, points: np.ndarray) -> None:
+        """Add a frame without searching (stored for later frames, nothing registered)."""
+        self.det.search = lambda d, frame: []
+        try:
+            self.det.add(points)
+        finally:
+            del self.det.search
+
+    def start(self, frame: int) -> None:
+        self.det._sync_index(frame)  # the frames that left the window enter the index before the clock starts
+        pool = self.ver.pool
+        if pool is not None:
+            self.worker_cpu = -pool.cpu_seconds()  # waits until the worker has built every pushed scan
+        self.counting = True
+
+    def add(self, points: np.ndarray) -> None:
+        self._spent_now["pass"] = self
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = self.det.add(points)
+        self.wall.append(time.perf_counter() - t0)
+        self.cpu.append(time.process_time() - c0)
+        self.regs += len(self.det.last_candidates)
+        self.loops.append([(c.match, c.fitness) for c in out])
+
+    def finish(self) -> dict:
+        pool = self.ver.pool
+        if pool is not None:
+            self.worker_cpu += pool.cpu_seconds()
+            self.shared = (pool.worker_tasks, pool.caller_tasks)
+        self.ver.close()
+        return {
+            "wall": np.array(self.wall),
+            "cpu": np.array(self.cpu),
+            "worker_cpu": self.worker_cpu,
+            "spent": self.spent,
+            "loops": self.loops,
+            "regs": self.regs,
+            "shared": self.shared,
+        }
+
+
+def run(scans: list, args: argparse.Namespace, names: list[str]) -> tuple[dict, int, int]:
+    """Every pass over the same scans in lockstep (the order rotating per frame, so that a change of
+    the machine's load hits every pass alike): {name: result}, the first timed frame, the window."""
     import orchnet.loops.aliasing as aliasing
-    from orchnet.loops import LoopDetector
-    from orchnet.loops.verify import Verifier
 
     set_threads(1)
-    ver = Verifier(**PASSES[name])
-    det = LoopDetector.from_checkpoint(args.checkpoint, verify=True, top_k=args.top_k, window=args.window, verifier=ver)
-    start = max(det.window + 1, args.start)
+    active: dict = {}
+    passes = [Pass(args, name, active) for name in names]
+    window = passes[0].det.window
+    start = max(window + 1, args.start)
     if len(scans) <= start:
         raise SystemExit(f"{len(scans)} frames; need more than the first timed one, {start}")
-    spent = {"describe": 0.0, "prepare": 0.0, "register": 0.0, "lanes": 0.0}
-    counting = False
-
-    def timed(key, fn):
-        def wrapped(*a, **k):
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **k)
-            finally:
-                if counting:
-                    spent[key] += time.perf_counter() - t0
-
-        return wrapped
-
-    # time the parts by wrapping the detector's collaborators (same calls, same order)
-    det._describer = timed("describe", det._describer)
-    ver.prepare, ver.register_many = timed("prepare", ver.prepare), timed("register", ver.register_many)
     lanes = aliasing.lane_alternatives
-    aliasing.lane_alternatives = timed("lanes", lanes)
-    wall, cpu, loops, n_regs = [], [], [], 0
+
+    def timed_lanes(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return lanes(*a, **k)
+        finally:
+            p = active.get("pass")
+            if p is not None and p.counting:
+                p.spent["lanes"] += time.perf_counter() - t0
+
+    aliasing.lane_alternatives = timed_lanes
     try:
-        det.search = lambda d, frame: []  # warm-up frames: stored, not searched
         for i in range(start):
-            det.add(scans[i])
-        del det.search
-        det._sync_index(start)  # the frames that left the window enter the index before the clock starts
-        pool = ver.pool
-        if pool is not None:
-            pool.cpu_seconds()  # the worker is up and has built every pushed scan
-        counting = True
-        c_workers = pool.cpu_seconds() if pool is not None else 0.0
+            for p in passes:
+                p.warm(scans[i])
+        for p in passes:
+            p.start(start)
         for i in range(start, len(scans)):
-            t0, c0 = time.perf_counter(), time.process_time()
-            out = det.add(scans[i])
-            wall.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
-            n_regs += len(det.last_candidates)
-            loops.append([(c.match, c.fitness) for c in out])
-        c_workers = (pool.cpu_seconds() if pool is not None else 0.0) - c_workers
-        shared = (pool.worker_tasks, pool.caller_tasks) if pool is not None else None
+            k = i % len(passes)
+            for p in passes[k:] + passes[:k]:
+                p.add(scans[i])
+        return {p.name: p.finish() for p in passes}, start, window
     finally:
         aliasing.lane_alternatives = lanes
-        ver.close()
-    return {
-        "wall": np.array(wall),
-        "cpu": np.array(cpu),
-        "worker_cpu": c_workers,
-        "spent": spent,
-        "loops": loops,
-        "regs": n_regs,
-        "start": start,
-        "window": det.window,
-        "shared": shared,
-    }
+        for p in passes:
+            p.ver.close()
 
 
 def report(name: str, r: dict) -> None:
@@ -195,14 +254,13 @@ def main() -> None:
     load0 = os.getloadavg()
     print(f"detector speed on {dataset}, frames 0..{n - 1}, top_k {args.top_k}; {cpu_model()}, {os.cpu_count()} cores")
     print(f"load average at the start {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
-    res = {}
-    for name in args.passes:
-        res[name] = r = run(scans, args, name)
-        if len(res) == 1:
-            print(
-                f"  {len(r['wall'])} timed add() calls (frames {r['start']}..{n - 1}; frames before {r['start']} "
-                f"stored without searching), {r['regs']} candidates registered, window {r['window']}"
-            )
+    res, start, window = run(scans, args, args.passes)
+    first = res[args.passes[0]]
+    print(
+        f"  {len(first['wall'])} timed add() calls per pass (frames {start}..{n - 1}; frames before {start} stored "
+        f"without searching), {first['regs']} candidates registered, window {window}; passes in lockstep"
+    )
+    for name, r in res.items():
         report(name, r)
     base = "previous" if "previous" in res else args.passes[0]
     b = res[base]
@@ -216,7 +274,7 @@ def main() -> None:
             f"same accepted loops on {agree} of the {with_loops} frames with loops (largest fitness difference "
             f"{worst:.2e})"
         )
-    if "current" in res and "current+worker" in res:
+    if base != "current" and "current" in res and "current+worker" in res:
         c, w = res["current"], res["current+worker"]
         agree, with_loops, worst = compare_loops(w["loops"], c["loops"])
         print(
