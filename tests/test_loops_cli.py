@@ -215,7 +215,8 @@ def test_detect_map_queries_last_seasons_database(tmp_path, tiny_ckpt, tiny_orch
     summary = json.loads(r.stdout)
     assert summary["map"] == str(db) and summary["frames"] == 30
     assert {p.name: p.stat().st_mtime_ns for p in db.iterdir()} == before  # nothing inserted or saved
-    assert sum(summary["reasons"].values()) == 30 * 2 and summary["aliasing"]["enabled"] is True
+    # the top-2 of 30 queries, plus any odometry or sequence proposals
+    assert sum(summary["reasons"].values()) >= 30 * 2 and summary["aliasing"]["enabled"] is True
     assert len(out.read_text().splitlines()) - 1 == summary["accepted"] == len(summary["loops"])
     # independent scoring: a true loop lies < r_th away and less than half a row spacing across the heading
     from orchnet.data import load_sequence
@@ -252,3 +253,19 @@ def test_detect_map_queries_last_seasons_database(tmp_path, tiny_ckpt, tiny_orch
     assert r.returncode == 2 and "--map and --database" in r.stderr
     r = orchnet("detect", "--dataset", tiny_orchard["summer"], "--out", tmp_path / "x.csv", "--verify", "--margin", "2")
     assert r.returncode == 2 and "--margin" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_detect_workers_give_the_same_loops(tmp_path, tiny_ckpt, tiny_orchard):
+    """--workers 1 shares the registrations with a worker process: the same loops, byte for byte."""
+    data = tiny_orchard["autumn"]
+    outs = []
+    for workers in ("0", "1"):
+        out = tmp_path / f"loops{workers}.csv"
+        args = ["detect", "--checkpoint", tiny_ckpt, "--dataset", data, "--out", out, "--verify"]
+        args += ["--threshold", "0.5", "--top-k", "2", "--max-frames", "70", "--no-aliasing", "--workers", workers]
+        r = orchnet(*args)
+        assert r.returncode == 0, r.stderr
+        outs.append(out.read_text())
+    assert outs[0] == outs[1] and len(outs[0].splitlines()) > 1
+    r = orchnet("detect", "--dataset", data, "--out", tmp_path / "x.csv", "--workers", "-1")
+    assert r.returncode == 2 and "--workers" in r.stderr and not (tmp_path / "x.csv").exists()

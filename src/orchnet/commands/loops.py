@@ -163,6 +163,12 @@ def register(app: typer.Typer) -> None:
         row_spacing: Optional[float] = typer.Option(
             None, "--row-spacing", help="Row spacing, metres (default: the dataset's meta.yaml, else 3.5)."
         ),
+        workers: int = typer.Option(
+            0,
+            "--workers",
+            min=0,
+            help="Extra processes that share each scan's registrations (--verify; same results, uses more cores).",
+        ),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file and --database."),
         max_frames: Optional[int] = typer.Option(None, "--max-frames", help="Stream only the first N frames."),
         format: str = typer.Option("auto", "--format", help="Dataset format (auto-detected by default)."),
@@ -224,6 +230,7 @@ def register(app: typer.Typer) -> None:
                 progress,
                 map_db,
                 alias_flags,
+                workers,
             )
         if as_json:
             typer.echo(json.dumps(summary))
@@ -267,6 +274,7 @@ def _detect(
     progress: bool,
     map_db: Optional[Path] = None,
     alias_flags: Optional[dict[str, Any]] = None,
+    workers: int = 0,
 ) -> dict[str, Any]:
     """The work of `orchnet detect`; returns the JSON summary."""
     import numpy as np
@@ -283,7 +291,7 @@ def _detect(
     if verify:
         from orchnet.loops.verify import Verifier
 
-        verifier = Verifier(**({} if threshold is None else {"threshold": threshold}))
+        verifier = Verifier(workers=workers, **({} if threshold is None else {"threshold": threshold}))
     from orchnet.loops.aliasing import AliasingSettings, row_spacing_of
 
     seq = load_sequence(dataset, format=format)
@@ -295,6 +303,8 @@ def _detect(
         det = LoopDetector.load(map_db, checkpoint, index=index, verify=True if verify else None, top_k=top_k)
         if verify and threshold is not None and det.verifier is not None:
             det.verifier.threshold = float(threshold)
+        if det.verifier is not None:
+            det.verifier.workers = int(workers)  # not saved with a database: a run-time choice
         verify = det.verify
         if not verify and threshold is not None:
             det.max_distance = float(threshold)
@@ -314,14 +324,21 @@ def _detect(
     reasons: dict[str, int] = {}
     mode = "query" if map_db is not None else "insert"
     t0 = time.perf_counter()
-    for i in track(range(n), "detecting loops", enabled=progress and not as_json):
-        pose = seq.poses[i] if np.isfinite(seq.poses[i]).all() else None
-        cands = det.add(seq.scan(i), pose=pose, timestamp=float(seq.timestamps[i]), mode=mode)
-        if cands:
-            accepted.append(cands[0])
-        for c in det.last_candidates:
-            key = (c.reason or "unverified").split(":")[0]
-            reasons[key] = reasons.get(key, 0) + 1
+    try:
+        for i in track(range(n), "detecting loops", enabled=progress and not as_json):
+            pose = seq.poses[i] if np.isfinite(seq.poses[i]).all() else None
+            cands = det.add(seq.scan(i), pose=pose, timestamp=float(seq.timestamps[i]), mode=mode)
+            if verify:
+                # the query's loop first, then any earlier queries' loops its sequence confirmed (confirmed_at)
+                accepted.extend(c for c in cands if c.accepted)
+            elif cands:
+                accepted.append(cands[0])
+            for c in [*det.last_candidates, *getattr(det, "last_proposals", [])]:
+                key = (c.reason or "unverified").split(":")[0]
+                reasons[key] = reasons.get(key, 0) + 1
+    finally:
+        if det.verifier is not None:
+            det.verifier.close()  # stops any registration workers
     seconds = time.perf_counter() - t0
     with guarded_output_file(out, overwrite=overwrite) as tmp:
         tmp.write_text(loops_csv(accepted))
@@ -355,7 +372,15 @@ def _detect(
         "aliasing": det.aliasing.to_dict() if verify else None,
         "reasons": reasons,
         "loops": [
-            {"query": c.query, "match": c.match, "fitness": c.fitness, "distance": c.distance, "reason": c.reason}
+            {
+                "query": c.query,
+                "match": c.match,
+                "fitness": c.fitness,
+                "distance": c.distance,
+                "reason": c.reason,
+                "source": c.source,
+                "confirmed_at": c.confirmed_at,
+            }
             for c in accepted
         ],
     }
