@@ -392,7 +392,8 @@ def replay(z: dict, threshold: float, aliasing: dict | None, odometry: str = "no
         else:
 
             def alts(c, r=r):
-                if z["alt_col"][r] != c.column:
+                # proposals (odometry / sequence) have no dumped column: their lane shifts were not registered
+                if z["alt_col"][r] != getattr(c, "column", None):
                     reasons["(lane shifts not registered)"] += 1
                     return []
                 return [
