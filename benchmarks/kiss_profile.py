@@ -1,6 +1,6 @@
 """Where the kiss-icp worker's time goes, per sweep, and what a kiss-icp setting does to speed and ATE.
 
-    python benchmarks/kiss_profile.py /work/data/v2-quick-s0/summer --sweeps 300 [--threads 1]
+    python benchmarks/kiss_profile.py Q/summer --sweeps 300 [--threads 1]
         [--set kiss_max_points_per_voxel=10 ...] [--against-default]
 
 Runs the worker's loop in this process over the first N sweeps, with kiss-icp's register_frame

@@ -1,7 +1,7 @@
 """KISS-SLAM (PRBonn, with its own defaults) beside `orchnet slam --odometry kiss` on one dataset: one table.
 
-    python benchmarks/peer_kiss_slam.py /work/data/v2-quick-s0/summer \\
-        --kiss-slam-python /work/scratch/kiss-slam-venv/bin/python [--sweeps 2000] [--orchnet-out DIR]
+    python benchmarks/peer_kiss_slam.py Q/summer \\
+        --kiss-slam-python KISS_SLAM_VENV/bin/python [--sweeps 2000] [--orchnet-out DIR]
 
 KISS-SLAM runs in its own interpreter (`--kiss-slam-python`, a virtual environment with the pip
 package `kiss-slam`; default: this interpreter, if it imports kiss_slam). This script decodes the

@@ -1,6 +1,6 @@
 """`orchnet slam` end to end: sweeps per second and each stage's time, the previous serial pipeline beside it.
 
-    python benchmarks/slam_speed.py /work/data/v2-quick-s0/summer --sweeps 1000 [--odometry kiss] [--no-previous]
+    python benchmarks/slam_speed.py Q/summer --sweeps 1000 [--odometry kiss] [--no-previous]
         [--kiss-threads 1 2] [--set kiss_max_points_per_voxel=10 ...]
 
 Runs the first N sweeps (the place frames among them) twice in this process: first the previous
