@@ -117,8 +117,7 @@ def show(r: dict) -> None:
 
 
 def main() -> None:
-    from orchnet.errors import OrchnetError
-    from slam_speed import parse_settings
+    from slam_speed import checked_inputs
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset", type=Path)
@@ -127,15 +126,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a SlamConfig kiss_ field")
     ap.add_argument("--against-default", action="store_true", help="also SlamConfig's defaults, first")
     args = ap.parse_args()
-    try:
-        settings = parse_settings(args.set)
-        if not (args.dataset / "meta.yaml").is_file():
-            from orchnet.errors import DataError
-
-            raise DataError(f"{args.dataset}: not a dataset folder (expected meta.yaml and scans/)")
-    except OrchnetError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+    settings = checked_inputs(args.dataset, args.set)
     rows = []
     if args.against_default and settings:
         rows.append(profile(args.dataset, args.sweeps, args.threads, {}))

@@ -52,6 +52,20 @@ def parse_settings(items: list[str]) -> dict:
         raise ConfigError(f"--set {key}={out.get(key)!r}: {first['msg']}") from None
 
 
+def checked_inputs(dataset: Path, items: list[str]) -> dict:
+    """The validated --set settings after checking DATASET is a dataset folder; one error line, exit 2."""
+    from orchnet.errors import DataError, OrchnetError
+
+    try:
+        settings = parse_settings(items)
+        if not (dataset / "meta.yaml").is_file():
+            raise DataError(f"{dataset}: not a dataset folder (expected meta.yaml and scans/)")
+    except OrchnetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return settings
+
+
 def place_frames_before(dataset: Path, sweeps: int | None) -> int | None:
     """Number of place frames whose sweep index is below `sweeps` (None: all)."""
     if sweeps is None:
@@ -206,17 +220,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a SlamConfig field, repeatable")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    from orchnet.errors import OrchnetError
 
-    try:
-        settings = parse_settings(args.set)
-        if not (args.dataset / "meta.yaml").is_file():
-            from orchnet.errors import DataError
-
-            raise DataError(f"{args.dataset}: not a dataset folder (expected meta.yaml and scans/)")
-    except OrchnetError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+    settings = checked_inputs(args.dataset, args.set)
     os.environ.pop("ORCHNET_KISS_CACHE", None)
     frames = place_frames_before(args.dataset, args.sweeps or None)
     rows = []

@@ -333,7 +333,7 @@ def _detect(
                 accepted.extend(c for c in cands if c.accepted)
             elif cands:
                 accepted.append(cands[0])
-            for c in [*det.last_candidates, *getattr(det, "last_proposals", [])]:
+            for c in [*det.last_candidates, *det.last_proposals]:
                 key = (c.reason or "unverified").split(":")[0]
                 reasons[key] = reasons.get(key, 0) + 1
     finally:

@@ -200,23 +200,15 @@ def _run_kiss(seq: ScanSequence, n: int, settings: dict, progress: bool) -> np.n
     """kiss-icp itself over frames 0..n-1 (see run_kiss)."""
     from orchnet.utils.optional import require
 
-    KISSConfig = require("kiss_icp.config", "kiss-icp odometry").KISSConfig
     KissICP = require("kiss_icp.kiss_icp", "kiss-icp odometry").KissICP
 
+    from orchnet.slam.stream import kiss_config
     from orchnet.utils.progress import track
 
-    max_range, min_range, voxel_size = settings["max_range"], settings["min_range"], settings["voxel_size"]
-    max_iterations, deskew = settings["max_iterations"], settings["deskew"]
     period = 1.0 / float(seq.meta.get("scan_rate_hz", 10.0) or 10.0)
-    use_time = bool(deskew) and n > 0 and len(sweep_times(seq.scan_fields(0), period)) > 0
-    kcfg = KISSConfig()
-    kcfg.data.max_range = float(max_range)
-    kcfg.data.min_range = float(min_range)
-    kcfg.data.deskew = use_time
-    kcfg.mapping.voxel_size = float(voxel_size)
-    kcfg.registration.max_num_iterations = int(max_iterations)
-    kcfg.registration.max_num_threads = 1  # the filters run beside it; threads only contend on small machines
-    odom = KissICP(kcfg)
+    use_time = bool(settings["deskew"]) and n > 0 and len(sweep_times(seq.scan_fields(0), period)) > 0
+    # one thread: the filters run beside it; threads only contend on small machines
+    odom = KissICP(kiss_config(settings, use_time, threads=1))
     poses = np.empty((n, 4, 4), dtype=np.float64)
     empty = np.zeros(0, dtype=np.float64)
     for i in track(range(n), "kiss-icp odometry", total=n, enabled=progress):
