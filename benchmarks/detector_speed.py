@@ -1,7 +1,7 @@
 """Online loop detector speed: LoopDetector.add() with the shipped model, verifying the top 5, in scans/s.
 
     .venv/bin/python benchmarks/detector_speed.py [--dataset D] [--start S] [--frames 200] [--top-k 5]
-        [--passes previous current current+worker] [--checkpoint C]
+        [--passes previous current current+worker current+worker/serial-lanes] [--checkpoint C]
 
 Streams scans of D (default: simulate the `tiny` orchard into a temporary folder) through
 LoopDetector(verify=True, top_k=5), once per pass, in the same process on the same scans:
@@ -10,6 +10,9 @@ LoopDetector(verify=True, top_k=5), once per pass, in the same process on the sa
   previous2        the same with small_gicp's num_threads=2 (the earlier way to use a second core)
   current          the current Verifier, one process
   current+worker   the current Verifier with one registration worker process (Verifier(workers=1))
+  current+worker/serial-lanes
+                   the same, but the lane-shifted alternatives of the aliasing tests registered one by
+                   one in this process (how they ran before they went through Verifier.refine_many)
 
 Frames before `--start` are added without searching (prepared and stored only: the database a
 revisit needs, without registering it); the `--frames` frames from `--start` on are timed. The
@@ -19,10 +22,12 @@ pass it prints the wall time and the CPU time per add() (this process, all threa
 workers' processes), scans/s and the ratio to the sensor's 10 Hz rate, the share of the wall time
 spent describing, preparing, registering the candidates and registering the lane-shifted
 alternatives (aliasing tests), then the speed-up of every pass over `previous` (wall and CPU) and
-whether the accepted loops agree (the worker pass must equal `current` exactly; `previous` within
-the registration's noise). torch and numba run one thread in every pass. The CPU model and the
-load average are printed: other jobs on the cores slow every wall-time figure down, and the CPU
-time is then the better estimate of an idle machine.
+whether the accepted loops agree (the worker passes must equal `current` exactly; `previous` within
+the registration's noise). With both worker passes it prints the lane alternatives' time per add()
+of one over the other and whether every candidate's fitness, pose and decision are identical.
+torch and numba run one thread in every pass. The CPU model and the load average are printed:
+other jobs on the cores slow every wall-time figure down, and the CPU time is then the better
+estimate of an idle machine.
 """
 
 from __future__ import annotations
@@ -46,7 +51,23 @@ PASSES = {
     "previous2": {"convergence_deg": 0.1, "convergence_m": 0.001, "num_threads": 2},
     "current": {},
     "current+worker": {"workers": 1},
+    "current+worker/serial-lanes": {"workers": 1},
 }
+#: passes whose lane-shifted alternatives run one by one in this process (lanes_one_by_one)
+SERIAL_LANES = {"current+worker/serial-lanes"}
+
+
+def lanes_one_by_one(verifier, query, match, t_match_query, settings):
+    """The aliasing tests' lane alternatives as they ran before the batched path: each seed registered
+    here with register_from, then its shared fitness (the same numbers, without the workers)."""
+    from orchnet.loops import aliasing
+
+    out = []
+    for label, seed in aliasing.lane_shift_seeds(t_match_query, settings.row_spacing, settings.lane_shifts):
+        _, t = aliasing.register_from(verifier, query, match, seed)
+        ref, fit = aliasing.shared_fitness(verifier, query, match, t_match_query, t)
+        out.append(aliasing.Alternative(fitness=fit, relative_pose=t, label=label, reference=ref))
+    return out
 
 
 def cpu_model() -> str:
@@ -88,6 +109,9 @@ class Pass:
         self.wall: list[float] = []
         self.cpu: list[float] = []
         self.loops: list[list] = []
+        self.decisions: list[list] = []  # every candidate of every add(): match, fitness, pose bytes, reason
+        self.lane_calls = 0
+        self.serial_lanes = name in SERIAL_LANES
         self.regs = 0
         self.worker_cpu = 0.0
         self.shared = None
@@ -132,6 +156,12 @@ class Pass:
         self.cpu.append(time.process_time() - c0)
         self.regs += len(self.det.last_candidates)
         self.loops.append([(c.match, c.fitness) for c in out])
+        self.decisions.append(
+            [
+                (c.match, c.fitness, None if c.relative_pose is None else c.relative_pose.tobytes(), c.reason)
+                for c in self.det.last_candidates
+            ]
+        )
 
     def finish(self) -> dict:
         pool = self.ver.pool
@@ -145,6 +175,8 @@ class Pass:
             "worker_cpu": self.worker_cpu,
             "spent": self.spent,
             "loops": self.loops,
+            "decisions": self.decisions,
+            "lane_calls": self.lane_calls,
             "regs": self.regs,
             "shared": self.shared,
         }
@@ -165,13 +197,15 @@ def run(scans: list, args: argparse.Namespace, names: list[str]) -> tuple[dict, 
     lanes = aliasing.lane_alternatives
 
     def timed_lanes(*a, **k):
+        p = active.get("pass")
+        fn = lanes_one_by_one if p is not None and p.serial_lanes else lanes
         t0 = time.perf_counter()
         try:
-            return lanes(*a, **k)
+            return fn(*a, **k)
         finally:
-            p = active.get("pass")
             if p is not None and p.counting:
                 p.spent["lanes"] += time.perf_counter() - t0
+                p.lane_calls += 1
 
     aliasing.lane_alternatives = timed_lanes
     try:
@@ -202,8 +236,14 @@ def report(name: str, r: dict) -> None:
         f"= {rate / SENSOR_HZ:.2f}x the sensor; CPU {1e3 * cpu:6.1f} ms/add "
         f"(workers {1e3 * r['worker_cpu'] / len(w):.1f}) -> {1 / cpu:5.1f} scans/s per core; shares "
         + ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in r["spent"].items())
-        + f"; {1e3 * r['spent']['register'] / max(r['regs'], 1):.1f} ms wall a candidate{shared}"
+        + f"; {1e3 * r['spent']['register'] / max(r['regs'], 1):.1f} ms wall a candidate; lanes "
+        + f"{1e3 * r['spent']['lanes'] / len(w):.1f} ms/add over {r['lane_calls']} calls{shared}"
     )
+
+
+def same_decisions(a: list, b: list) -> int:
+    """How many add() calls differ in any candidate's match, fitness, pose bits or reason (0: identical)."""
+    return sum(x != y for x, y in zip(a, b)) + abs(len(a) - len(b))
 
 
 def compare_loops(a: list, b: list) -> tuple[int, int, float]:
@@ -281,6 +321,24 @@ def main() -> None:
             f"  current+worker / current: wall {c['wall'].sum() / w['wall'].sum():.2f}x faster; same accepted loops "
             f"on {agree} of the {with_loops} frames with loops (largest fitness difference {worst:.2e})"
         )
+    if "current+worker" in res and "current+worker/serial-lanes" in res:
+        w, s = res["current+worker"], res["current+worker/serial-lanes"]
+        lw, ls = w["spent"]["lanes"], s["spent"]["lanes"]
+        n = len(w["wall"])
+        print(
+            f"  lane alternatives, batched (current+worker) / one by one (current+worker/serial-lanes): "
+            f"{1e3 * lw / n:.1f} / {1e3 * ls / n:.1f} ms/add = {ls / max(lw, 1e-12):.2f}x faster "
+            f"({w['lane_calls']} / {s['lane_calls']} calls); whole add() {s['wall'].sum() / w['wall'].sum():.2f}x "
+            f"faster; candidates identical on {n - same_decisions(w['decisions'], s['decisions'])} of {n} adds"
+        )
+    if "current" in res:
+        for name, r in res.items():
+            if name.startswith("current+"):
+                differ = same_decisions(r["decisions"], res["current"]["decisions"])
+                print(
+                    f"  {name} / current: every candidate's fitness, pose bits and reason identical on "
+                    f"{len(r['wall']) - differ} of {len(r['wall'])} adds"
+                )
     load = os.getloadavg()
     print(f"load average now {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     if tmp is not None:

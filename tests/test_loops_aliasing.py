@@ -414,6 +414,56 @@ def test_distinct_place_passes_uniqueness(verifier):
     assert max(a.fitness for a in alts) < v.fitness - 0.2
 
 
+def _lanes_one_by_one(verifier, q, m, t, settings):
+    """The lane alternatives registered seed by seed in this process (the path before they were batched)."""
+    from orchnet.loops.aliasing import lane_shift_seeds
+
+    out = []
+    for label, seed in lane_shift_seeds(t, settings.row_spacing, settings.lane_shifts):
+        s = np.array(verifier.align(q, m, np.asarray(seed, dtype=np.float64), "fine"), dtype=np.float64)  # fine only
+        # shared fitness computed here from the raw nearest-neighbour distances
+        tree = verifier._gicp_of(m)[1]
+        pts = q.cloud.astype(np.float64)
+        inside, inl = np.ones(len(pts), dtype=bool), []
+        for pose in (t, s):
+            x = pts @ pose[:3, :3].T + pose[:3, 3]
+            inside &= np.hypot(x[:, 0], x[:, 1]) < verifier.max_range - verifier.inlier_radius
+            _, sq = tree.batch_nearest_neighbor_search(x, num_threads=1)
+            inl.append(np.asarray(sq, dtype=np.float64).ravel() <= verifier.inlier_radius**2)
+        out.append((label, float(inl[1][inside].mean()), float(inl[0][inside].mean()), s))
+    return out
+
+
+def test_lane_alternatives_batched_equal_one_by_one_with_and_without_workers(verifier):
+    """lane_alternatives registers its seeds through refine_many: the same bits in-process and in a worker."""
+    from orchnet.loops.aliasing import AliasingSettings, lane_alternatives
+    from orchnet.loops.verify import Verifier
+
+    world = _orchard(periodic=True)
+    q, m = verifier.prepare(_scan(world, 0.3, 0.0)), verifier.prepare(_scan(world, 0.0, SPACING))
+    settings = AliasingSettings(sequence_length=0)
+    t = verifier.register(q, m).relative_pose
+    want = _lanes_one_by_one(verifier, q, m, t, settings)
+    assert [w[0] for w in want] == ["lane+1", "lane-1", "lane+2", "lane-2"]
+    assert len({round(w[1], 6) for w in want}) > 1  # distinct registrations, not one repeated
+
+    def same(alts) -> None:
+        assert [(a.label, a.fitness, a.reference) for a in alts] == [(w[0], w[1], w[2]) for w in want]
+        for a, w in zip(alts, want):
+            np.testing.assert_array_equal(a.relative_pose, w[3])
+
+    same(lane_alternatives(verifier, q, m, t, settings))  # workers=0
+    with Verifier(workers=1) as pooled:
+        pool = pooled.pool
+        pool.take_part = False  # every seed registered in the worker process
+        same(lane_alternatives(pooled, q, m, t, settings))
+        assert pool.worker_tasks == 4 and pool.caller_tasks == 0
+        pool.take_part = True  # shared between the worker and this process
+        same(lane_alternatives(pooled, q, m, t, settings))
+        assert pool.worker_tasks + pool.caller_tasks == 8
+    assert lane_alternatives(verifier, q, m, t, settings.replace(lane_shifts=[])) == []
+
+
 # ---- the detector ------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory):

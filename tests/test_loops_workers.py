@@ -141,23 +141,39 @@ def test_workers_ignore_ctrl_c_and_stop_on_close(scans):
         Verifier(workers=-1)
 
 
-def test_a_detector_with_a_worker_decides_as_in_process(scans):
+def test_a_detector_with_a_worker_decides_as_in_process(scans, monkeypatch):
+    import orchnet.loops.aliasing as aliasing
     from orchnet.loops import LoopDetector
     from orchnet.loops.verify import Verifier
 
+    lane_calls = []
+    real = aliasing.lane_alternatives
+
+    def counted(verifier, *a, **k):
+        lane_calls.append(verifier)
+        return real(verifier, *a, **k)
+
+    monkeypatch.setattr(aliasing, "lane_alternatives", counted)
     kw = {"window": 4, "top_k": 3, "verify": True, "aliasing": {"sequence_length": 0}}
     local = LoopDetector.from_checkpoint(None, verifier=Verifier(threshold=0.6), **kw)
     with Verifier(threshold=0.6, workers=1) as v:
         pooled = LoopDetector.from_checkpoint(None, verifier=v, **kw)
-        seen = []
+        seen, pooled_regs = [], 0
         for j in range(30, 44):
             a, b = pooled.add(scans.scan(j)), local.add(scans.scan(j))
             assert [(c.match, c.fitness, c.reason) for c in a] == [(c.match, c.fitness, c.reason) for c in b]
             ca, cb = pooled.last_candidates, local.last_candidates
             assert [(c.match, c.fitness, c.accepted) for c in ca] == [(c.match, c.fitness, c.accepted) for c in cb]
+            for x, y in zip(ca, cb):
+                assert x.reason == y.reason  # lane_alias reasons quote the lane alternatives' fitness
+                np.testing.assert_array_equal(x.relative_pose, y.relative_pose)
             seen += [c.accepted for c in cb]
-        # lists of one candidate run in-process without the pool
-        assert 0 < v.pool.worker_tasks + v.pool.caller_tasks <= len(seen) and any(seen)
+            ranked = sum(c.source == "descriptor" for c in cb)
+            pooled_regs += ranked if ranked >= 2 else 0  # lists of one candidate run in-process without the pool
+        lanes = sum(x is v for x in lane_calls)
+        assert lanes > 0 and any(seen)
+        # the descriptor's candidates and the lane shifts (4 seeds a call) went through the pool
+        assert v.pool.worker_tasks + v.pool.caller_tasks == pooled_regs + 4 * lanes
 
 
 def test_ctrl_c_during_a_job_closes_the_pool(scans, monkeypatch):

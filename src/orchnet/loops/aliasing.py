@@ -209,12 +209,12 @@ class Alternative:
 def register_from(
     verifier: Verifier, query: PreparedScan, match: PreparedScan, init: np.ndarray, coarse: bool = False
 ) -> tuple[float, np.ndarray]:
-    """(fitness, T_match_query) of a registration started at `init` (4x4); the fine stage only unless coarse."""
-    t = np.asarray(init, dtype=np.float64)
-    for stage in ("coarse", "fine") if coarse else ("fine",):
-        t = verifier.align(query, match, t, stage)
-    t = np.array(t, dtype=np.float64)
-    return verifier.fitness(query, match, t), t
+    """(fitness, T_match_query) of a registration started at `init` (4x4); the fine stage only unless coarse.
+
+    Verifier.refine itself (one seed, in this process); Verifier.refine_many runs several seeds of one
+    pair, shared with the verifier's registration workers, with the same results.
+    """
+    return verifier.refine(query, match, init, coarse=coarse)
 
 
 def lane_shift_seeds(
@@ -239,19 +239,28 @@ def shared_fitness(
     (those points can never be inliers); counting only the points inside under both poses
     compares the two hypotheses on equal terms.
     """
-    verifier._gicp_of(match)
-    tree = match._gicp[1]
     pts = query.cloud.astype(np.float64)
-    inside = np.ones(len(pts), dtype=bool)
-    inlier = []
-    for t in (t_a, t_b):
-        q = pts @ t[:3, :3].T + t[:3, 3]
-        inside &= np.hypot(q[:, 0], q[:, 1]) < verifier.max_range - verifier.inlier_radius
-        _, sq = tree.batch_nearest_neighbor_search(q, num_threads=verifier.num_threads)
-        inlier.append(np.asarray(sq, dtype=np.float64).ravel() <= verifier.inlier_radius**2)
+    in_a, inlier_a = _placed(verifier, match, pts, t_a)
+    in_b, inlier_b = _placed(verifier, match, pts, t_b)
+    return _shared(in_a, inlier_a, in_b, inlier_b)
+
+
+def _placed(verifier: Verifier, match: PreparedScan, pts: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(inside, inlier): per query point (N, 3 float64) under pose t, whether it stays within the match's
+    range and whether it lies within inlier_radius of a match voxel centre."""
+    verifier._gicp_of(match)
+    q = pts @ t[:3, :3].T + t[:3, 3]
+    inside = np.hypot(q[:, 0], q[:, 1]) < verifier.max_range - verifier.inlier_radius
+    _, sq = match._gicp[1].batch_nearest_neighbor_search(q, num_threads=verifier.num_threads)
+    return inside, np.asarray(sq, dtype=np.float64).ravel() <= verifier.inlier_radius**2
+
+
+def _shared(in_a: np.ndarray, inlier_a: np.ndarray, in_b: np.ndarray, inlier_b: np.ndarray) -> tuple[float, float]:
+    """The two inlier shares over the points inside under both poses ((0, 0) when none is)."""
+    inside = in_a & in_b
     if not inside.any():
         return 0.0, 0.0
-    return float(inlier[0][inside].mean()), float(inlier[1][inside].mean())
+    return float(inlier_a[inside].mean()), float(inlier_b[inside].mean())
 
 
 def lane_alternatives(
@@ -264,12 +273,20 @@ def lane_alternatives(
     """The match registered from every lane-shifted seed of the candidate's pose.
 
     Each alternative's fitness and the candidate's `reference` fitness are counted on the query
-    points both poses keep in range (`shared_fitness`).
+    points both poses keep in range (`shared_fitness`). The seeds are registered together
+    (Verifier.refine_many: shared with the verifier's registration workers when it has some),
+    with the results of registering them one by one (register_from); the candidate's own pose is
+    placed in the match once for all of them.
     """
+    seeds = lane_shift_seeds(t_match_query, settings.row_spacing, settings.lane_shifts)
+    if not seeds:
+        return []
+    regs = verifier.refine_many(query, match, [seed for _, seed in seeds])
+    pts = query.cloud.astype(np.float64)
+    own = _placed(verifier, match, pts, t_match_query)
     out = []
-    for label, seed in lane_shift_seeds(t_match_query, settings.row_spacing, settings.lane_shifts):
-        _, t = register_from(verifier, query, match, seed)
-        ref, fit = shared_fitness(verifier, query, match, t_match_query, t)
+    for (label, _), (_, t) in zip(seeds, regs):
+        ref, fit = _shared(*own, *_placed(verifier, match, pts, t))
         out.append(Alternative(fitness=fit, relative_pose=t, label=label, reference=ref))
     return out
 
