@@ -197,27 +197,25 @@ def _kiss_cache_path(seq: ScanSequence, n: int, settings: dict) -> Path | None:
 
 
 def _run_kiss(seq: ScanSequence, n: int, settings: dict, progress: bool) -> np.ndarray:
-    """kiss-icp itself over frames 0..n-1 (see run_kiss)."""
+    """kiss-icp itself over frames 0..n-1 (see run_kiss).
+
+    The sweeps are decoded by orchnet.slam.stream.SweepFrames, as SLAM's kiss-icp worker decodes
+    them: a compact native dataset straight from its fixed-point records (the numbers the general
+    reader gives, bit for bit, without building its full records), any other through scan_fields.
+    """
     from orchnet.utils.optional import require
 
     KissICP = require("kiss_icp.kiss_icp", "kiss-icp odometry").KissICP
 
-    from orchnet.slam.stream import kiss_config
+    from orchnet.slam.stream import SweepFrames, kiss_config
     from orchnet.utils.progress import track
 
-    period = 1.0 / float(seq.meta.get("scan_rate_hz", 10.0) or 10.0)
-    use_time = bool(settings["deskew"]) and n > 0 and len(sweep_times(seq.scan_fields(0), period)) > 0
+    frames = SweepFrames(seq, bool(settings["deskew"]) and n > 0)
     # one thread: the filters run beside it; threads only contend on small machines
-    odom = KissICP(kiss_config(settings, use_time, threads=1))
+    odom = KissICP(kiss_config(settings, frames.use_time, threads=1))
     poses = np.empty((n, 4, 4), dtype=np.float64)
-    empty = np.zeros(0, dtype=np.float64)
     for i in track(range(n), "kiss-icp odometry", total=n, enabled=progress):
-        fields = seq.scan_fields(i)
-        pts = np.stack([fields["x"], fields["y"], fields["z"]], axis=1).astype(np.float64)
-        times = sweep_times(fields, period) if use_time else empty
-        if use_time and len(times) != len(pts):
-            times = np.full(len(pts), 0.5)
-        odom.register_frame(pts, times)
+        odom.register_frame(*frames(i))
         poses[i] = odom.last_pose
     return poses
 
