@@ -31,8 +31,9 @@ pairs (autumn and summer, all accepted ones included) the looser steps cut the G
 accepted pose by at most 0.1 m.
 
 Worker processes (`workers`, default 0): small_gicp holds the GIL while it aligns, so a second core
-is used through processes (orchnet.loops.workers): `register_many` and `refine_many` share their
-registrations with them, with the same results as in-process; every prepared scan is pushed to
+is used through processes (orchnet.loops.workers): `register_many` (a query's candidates) and
+`refine_many` (seeds of one pair, e.g. the aliasing tests' lane shifts: aliasing.lane_alternatives)
+share their registrations with them, with the same results as in-process; every prepared scan is pushed to
 them at once so they build its structures while the caller goes on. Not a setting of the results,
 so not in params(): a verifier built from saved params runs in-process until `workers` is set.
 """
