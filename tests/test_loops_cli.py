@@ -269,3 +269,81 @@ def test_detect_workers_give_the_same_loops(tmp_path, tiny_ckpt, tiny_orchard):
     assert outs[0] == outs[1] and len(outs[0].splitlines()) > 1
     r = orchnet("detect", "--dataset", data, "--out", tmp_path / "x.csv", "--workers", "-1")
     assert r.returncode == 2 and "--workers" in r.stderr and not (tmp_path / "x.csv").exists()
+
+
+def _dataset_copy(src: Path, dst: Path, skip: tuple[str, ...] = ()) -> Path:
+    """A changeable copy of a native dataset: its text files copied (but `skip`), scans/ linked."""
+    import shutil
+
+    dst.mkdir()
+    for f in src.iterdir():
+        if f.name == "scans":
+            (dst / "scans").symlink_to(f.resolve(), target_is_directory=True)
+        elif f.name not in skip:
+            shutil.copy(f, dst / f.name)
+    return dst
+
+
+def test_detect_odometry_choices_are_scored_against_the_dataset(tmp_path, tiny_ckpt, tiny_orchard):
+    """dataset, none and (querying a map) wheel each run; the score stays the dataset's whatever the odometry."""
+    common = ["--checkpoint", tiny_ckpt, "--verify", "--threshold", "0.5", "--top-k", "2", "--json", "--no-progress"]
+    autumn = tiny_orchard["autumn"]
+    db = tmp_path / "db"
+    runs = {}
+    for choice, extra in (("dataset", ["--database", db]), ("none", ["--odometry", "none"])):
+        out = tmp_path / f"{choice}.csv"
+        r = orchnet("detect", "--dataset", autumn, "--out", out, "--max-frames", "40", *common, *extra)
+        assert r.returncode == 0, r.stderr
+        runs[choice] = json.loads(r.stdout)
+        assert runs[choice]["odometry"] == choice  # the default is "dataset"
+        assert len(out.read_text().splitlines()) - 1 == runs[choice]["accepted"]
+    assert set(runs["none"]) == set(runs["dataset"])  # the same keys whatever the choice
+    assert runs["none"]["gt"] == runs["dataset"]["gt"]
+    assert runs["none"]["metrics"]["anchors"] == runs["dataset"]["metrics"]["anchors"]
+    # --map with the wheel odometry of a summer run whose odometry frame lies far from the map's (turned
+    # and shifted by hundreds of metres): the detector's odometry rules only use offsets between the two
+    # frames, and the score is still the dataset's, so scoring with the wheel poses would find no anchors
+    summer = _dataset_copy(tiny_orchard["summer"], tmp_path / "summer")
+    wheel = np.loadtxt(summer / "wheel_odometry.txt")
+    c, s = np.cos(2.0), np.sin(2.0)
+    x, y = c * wheel[:, 0] - s * wheel[:, 1] + 500.0, s * wheel[:, 0] + c * wheel[:, 1] - 300.0
+    np.savetxt(summer / "wheel_odometry.txt", np.c_[x, y, wheel[:, 2] + 2.0], fmt="%.6f")
+    out = tmp_path / "map-wheel.csv"
+    args = ["--map", db, "--dataset", summer, "--out", out, "--max-frames", "30", "--odometry", "wheel"]
+    r = orchnet("detect", *args, *common)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    m = summary["metrics"]
+    assert summary["odometry"] == "wheel" and summary["map"] == str(db) and m is not None
+    assert set(summary) == set(runs["dataset"])
+    assert len(out.read_text().splitlines()) - 1 == summary["accepted"]
+    # independent scoring against the two datasets' own poses
+    from orchnet.data import load_sequence
+
+    n_db = json.loads((db / "detector.json").read_text())["n_frames"]
+    m_pos, q_seq = load_sequence(autumn).positions[:n_db], load_sequence(summer)
+    diff = m_pos[None] - q_seq.positions[:30, None]
+    across = np.abs(np.einsum("qmk,qk->qm", diff, q_seq.poses[:30, :3, 1]))
+    positive = (np.linalg.norm(diff, axis=2) < m["r_th"]) & (across < summary["aliasing"]["row_spacing"] / 2)
+    assert m["anchors"] == int(positive.any(axis=1).sum()) > 0
+    assert m["true_positives"] == sum(bool(positive[lp["query"], lp["match"]]) for lp in summary["loops"])
+
+
+def test_detect_odometry_errors(tmp_path, tiny_orchard):
+    """A bad --odometry, a missing or short wheel file: one line, exit 2, no --out written."""
+    out = tmp_path / "l.csv"
+    r = orchnet("detect", "--dataset", tiny_orchard["autumn"], "--out", out, "--odometry", "bogus")
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "--odometry bogus" in r.stderr, r.stderr
+    assert "dataset, wheel, none" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    bare = _dataset_copy(tiny_orchard["autumn"], tmp_path / "bare", skip=("wheel_odometry.txt",))
+    r = orchnet("detect", "--dataset", bare, "--out", out, "--odometry", "wheel", "--verify")
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and len(r.stderr.strip().splitlines()) == 1
+    assert str(bare / "wheel_odometry.txt") in r.stderr and "not found" in r.stderr, r.stderr
+    lines = (tiny_orchard["autumn"] / "wheel_odometry.txt").read_text().splitlines()
+    (bare / "wheel_odometry.txt").write_text("\n".join(lines[:-2]) + "\n")
+    r = orchnet("detect", "--dataset", bare, "--out", out, "--odometry", "wheel")
+    assert r.returncode == 2 and str(bare / "wheel_odometry.txt") in r.stderr, r.stderr
+    assert f"{len(lines) - 2} wheel odometry lines for {len(lines)} sweeps" in r.stderr
+    r = orchnet("detect", "--dataset", bare, "--out", out, "--odometry", "none", "--database", tmp_path / "db")
+    assert r.returncode == 2 and "--database with --odometry none" in r.stderr, r.stderr
+    assert not out.exists() and not (tmp_path / "db").exists()

@@ -29,6 +29,49 @@ def loops_csv(cands: list[Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: what `orchnet detect --odometry` gives the detector's add(pose=...): the dataset's poses, its wheel
+#: odometry (wheel_odometry.txt) or nothing (the odometry-based aliasing rules off)
+ODOMETRY_CHOICES = ("dataset", "wheel", "none")
+
+
+def planar_poses(track: Any) -> Any:
+    """(N, 4, 4) float64 poses of (N, 3) planar x, y (metres), yaw (radians); z = 0, no roll or pitch."""
+    import numpy as np
+
+    track = np.asarray(track, dtype=np.float64).reshape(-1, 3)
+    c, s = np.cos(track[:, 2]), np.sin(track[:, 2])
+    poses = np.tile(np.eye(4), (len(track), 1, 1))
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
+    poses[:, 0, 3], poses[:, 1, 3] = track[:, 0], track[:, 1]
+    return poses
+
+
+def detect_poses(seq: Any, choice: str, wheel_file: Optional[Path] = None) -> Any:
+    """(N, 4, 4) float64 poses `orchnet detect --odometry choice` gives the detector for seq's N frames, or None.
+
+    "dataset": seq.poses (a non-finite one is later passed as no pose); "wheel": the wheel odometry
+    (wheel_file, default the dataset's wheel_odometry.txt, one 'x y yaw' line per sweep of
+    timestamps.txt) at each frame's sweep, as planar poses in the odometry frame (z = 0); "none": None.
+    A missing wheel file or one with a line count other than the sweeps' is a DataError naming it.
+    """
+    from orchnet.errors import ConfigError
+
+    if choice not in ODOMETRY_CHOICES:
+        raise ConfigError(f"--odometry {choice}: expected one of {', '.join(ODOMETRY_CHOICES)}")
+    if choice == "none":
+        return None
+    if choice == "dataset":
+        return seq.poses
+    from orchnet.data.wheel import WHEEL_FILE, read_wheel_odometry
+    from orchnet.localize.odometry import all_sweeps
+
+    # a simulated dataset's place frames (place_frames.txt) are a subset of its sweeps: row k of the
+    # wheel file is sweep k, so each frame takes the row of its own sweep
+    full, sweep_of = all_sweeps(seq)
+    track = read_wheel_odometry(Path(full.root) / WHEEL_FILE if wheel_file is None else wheel_file, len(full))
+    return planar_poses(track[sweep_of])
+
+
 def loop_metrics(accepted: list[Any], seq: Any, settings: Any) -> dict[str, Any] | None:
     """Precision and loop recall of accepted loops against the dataset's ground truth (None without finite poses).
 
@@ -172,6 +215,14 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file and --database."),
         max_frames: Optional[int] = typer.Option(None, "--max-frames", help="Stream only the first N frames."),
         format: str = typer.Option("auto", "--format", help="Dataset format (auto-detected by default)."),
+        odometry: str = typer.Option(
+            "dataset",
+            "--odometry",
+            help="Poses the detector's odometry rules get: dataset (its poses), wheel (its wheel_odometry.txt, "
+            "drifting as a robot's) or none (rules off). Scoring always uses the dataset's poses. With --map "
+            "the queries' odometry may lie in its own frame (the map-to-odometry offset comes from the accepted "
+            "loops); --database keeps dataset poses only (a later --map run scores against them).",
+        ),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
         progress: bool = progress_option(),
     ) -> None:
@@ -194,6 +245,14 @@ def register(app: typer.Typer) -> None:
         if map_db is not None and database is not None:
             raise ConfigError(
                 "--map and --database: a map is only queried (nothing is inserted), so there is nothing to save"
+            )
+        if odometry not in ODOMETRY_CHOICES:
+            raise ConfigError(f"--odometry {odometry}: expected one of {', '.join(ODOMETRY_CHOICES)}")
+        if database is not None and odometry != "dataset":
+            # the database stores the poses given to add(), and a later --map run scores against them
+            raise ConfigError(
+                f"--database with --odometry {odometry}: a saved map keeps the poses the detector got, which "
+                "later --map runs score against; save it with --odometry dataset"
             )
         alias_flags = {"margin": margin, "sequence_length": sequence_length, "row_spacing": row_spacing}
         alias_flags = {k: v for k, v in alias_flags.items() if v is not None}
@@ -231,13 +290,15 @@ def register(app: typer.Typer) -> None:
                 map_db,
                 alias_flags,
                 workers,
+                odometry,
             )
         if as_json:
             typer.echo(json.dumps(summary))
             return
         n, metrics = summary["frames"], summary["metrics"]
+        odo = "" if odometry == "dataset" else f", odometry: {odometry}"
         typer.echo(
-            f"{summary['accepted']} loops accepted in {n} frames ({summary['scans_per_s']} scans/s); wrote {out}"
+            f"{summary['accepted']} loops accepted in {n} frames ({summary['scans_per_s']} scans/s{odo}); wrote {out}"
         )
         if metrics is not None:
 
@@ -275,6 +336,7 @@ def _detect(
     map_db: Optional[Path] = None,
     alias_flags: Optional[dict[str, Any]] = None,
     workers: int = 0,
+    odometry: str = "dataset",
 ) -> dict[str, Any]:
     """The work of `orchnet detect`; returns the JSON summary."""
     import numpy as np
@@ -295,6 +357,7 @@ def _detect(
     from orchnet.loops.aliasing import AliasingSettings, row_spacing_of
 
     seq = load_sequence(dataset, format=format)
+    odo_poses = detect_poses(seq, odometry)  # a bad wheel file fails here, before any work or output
     _, gt = resolve(seq, None, *gt_flags)
     flags = dict(alias_flags or {})
     if "row_spacing" not in flags:
@@ -326,7 +389,7 @@ def _detect(
     t0 = time.perf_counter()
     try:
         for i in track(range(n), "detecting loops", enabled=progress and not as_json):
-            pose = seq.poses[i] if np.isfinite(seq.poses[i]).all() else None
+            pose = None if odo_poses is None or not np.isfinite(odo_poses[i]).all() else odo_poses[i]
             cands = det.add(seq.scan(i), pose=pose, timestamp=float(seq.timestamps[i]), mode=mode)
             if verify:
                 # the query's loop first, then any earlier queries' loops its sequence confirmed (confirmed_at)
@@ -363,6 +426,7 @@ def _detect(
         "threshold": threshold if threshold is not None else (det.verifier.threshold if verify else None),
         "index": index,
         "top_k": top_k,
+        "odometry": odometry,
         "window": det.window,
         "gt": {**gt.to_dict(), "source": gt.source},
         "seconds": round(seconds, 2),

@@ -1,0 +1,130 @@
+"""`orchnet detect --odometry`: which poses the detector gets (detect_poses), checked against the files by hand."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchnet.commands.loops import _detect, detect_poses, planar_poses
+from orchnet.data import load_sequence
+from orchnet.errors import ConfigError, DataError
+
+#: the place frames of the copy below: every third sweep from sweep 1 (sweeps 0, 2, 3, ... are odometry only)
+PLACE = np.arange(1, 319, 3)
+
+
+def copy_dataset(src: Path, dst: Path) -> Path:
+    """A copy of a native dataset (text files copied, scans/ linked) that a test may change."""
+    dst.mkdir()
+    for f in src.iterdir():
+        if f.name == "scans":
+            (dst / "scans").symlink_to(f.resolve(), target_is_directory=True)
+        else:
+            shutil.copy(f, dst / f.name)
+    return dst
+
+
+@pytest.fixture
+def placed(tiny_orchard, tmp_path) -> Path:
+    """tiny autumn with a place_frames.txt: the sequence loads PLACE, the wheel file still has a line per sweep."""
+    data = copy_dataset(tiny_orchard["autumn"], tmp_path / "placed")
+    assert len((data / "timestamps.txt").read_text().split()) == 319  # the tiny preset's sweeps
+    (data / "place_frames.txt").write_text("".join(f"{i}\n" for i in PLACE))
+    return data
+
+
+def hand_poses(rows: np.ndarray) -> np.ndarray:
+    """4x4 planar poses of x, y, yaw rows, one matrix written out at a time."""
+    out = []
+    for x, y, yaw in rows:
+        c, s = np.cos(yaw), np.sin(yaw)
+        out.append([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    return np.array(out)
+
+
+def test_planar_poses_are_rigid_and_match_the_rows():
+    rows = np.array([[1.5, -2.0, 0.0], [0.0, 3.0, np.pi / 2], [-4.0, 0.25, -2.5]])
+    got = planar_poses(rows)
+    np.testing.assert_allclose(got, hand_poses(rows), atol=1e-12)
+    # the sensor's x axis points along the yaw: (cos, sin, 0)
+    np.testing.assert_allclose(got[1, :3, 0], [0.0, 1.0, 0.0], atol=1e-12)
+    assert planar_poses(np.zeros((0, 3))).shape == (0, 4, 4)
+
+
+def test_wheel_poses_are_each_frames_own_sweep(placed):
+    seq = load_sequence(placed)
+    assert len(seq) == len(PLACE)
+    # row k of timestamps.txt is sweep k: the loaded frames are the place frames' sweeps
+    stamps = np.loadtxt(placed / "timestamps.txt")
+    np.testing.assert_array_equal(seq.timestamps, stamps[PLACE])
+    wheel = np.loadtxt(placed / "wheel_odometry.txt")
+    got = detect_poses(seq, "wheel")
+    assert got.shape == (len(PLACE), 4, 4) and got.dtype == np.float64
+    np.testing.assert_allclose(got, hand_poses(wheel[PLACE]), rtol=0, atol=1e-9 * max(1.0, np.abs(wheel).max()))
+    # not the dataset's poses: z = 0 and the dead-reckoned track drifts off the GNSS one
+    dataset = detect_poses(seq, "dataset")
+    np.testing.assert_array_equal(dataset, seq.poses)
+    assert np.abs(dataset[:, 2, 3]).min() > 0.1 and np.all(got[:, 2, 3] == 0)
+    assert np.linalg.norm(got[:, :2, 3] - dataset[:, :2, 3], axis=1).max() > 0.01
+    assert detect_poses(seq, "none") is None
+    with pytest.raises(ConfigError, match="--odometry bogus"):
+        detect_poses(seq, "bogus")
+
+
+def test_wheel_file_missing_or_short_names_the_file(placed):
+    lines = (placed / "wheel_odometry.txt").read_text().splitlines()
+    (placed / "wheel_odometry.txt").write_text("\n".join(lines[:-1]) + "\n")
+    seq = load_sequence(placed)
+    with pytest.raises(DataError, match=r"wheel_odometry\.txt: 318 wheel odometry lines for 319 sweeps"):
+        detect_poses(seq, "wheel")
+    (placed / "wheel_odometry.txt").unlink()
+    with pytest.raises(DataError, match=r"wheel_odometry\.txt: wheel odometry not found"):
+        detect_poses(seq, "wheel")
+    assert detect_poses(seq, "dataset") is seq.poses  # the other choices do not need the file
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory) -> Path:
+    import torch
+
+    from orchnet.config import load_config
+    from orchnet.models import build_model_from_config
+    from orchnet.train.checkpoint import save_checkpoint
+
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("odometry") / "tiny.pt"
+    save_checkpoint(path, build_model_from_config(cfg.model), cfg)
+    return path
+
+
+def test_detect_gives_the_chosen_poses_to_add(placed, tiny_ckpt, tmp_path, monkeypatch):
+    """The poses the command hands LoopDetector.add, recorded there, for each choice."""
+    from orchnet.loops.detector import LoopDetector
+
+    seen: list = []
+    original = LoopDetector.add
+
+    def recording_add(self, points, pose=None, timestamp=None, mode="insert"):
+        seen.append(None if pose is None else np.array(pose))
+        return original(self, points, pose=pose, timestamp=timestamp, mode=mode)
+
+    monkeypatch.setattr(LoopDetector, "add", recording_add)
+    seq = load_sequence(placed)
+    wheel = hand_poses(np.loadtxt(placed / "wheel_odometry.txt")[PLACE[:6]])
+    expected = {"dataset": seq.poses[:6], "wheel": wheel, "none": [None] * 6}
+    for choice, want in expected.items():
+        seen.clear()
+        out = tmp_path / f"{choice}.csv"
+        args = (placed, out, tiny_ckpt, False, None, 2, "exact", (None, None, None), None, False, 6, "auto")
+        summary = _detect(*args, True, False, odometry=choice)
+        assert summary["odometry"] == choice and summary["frames"] == 6 and out.is_file()
+        assert len(seen) == 6
+        for got, w in zip(seen, want):
+            if w is None:
+                assert got is None
+            else:
+                np.testing.assert_allclose(got, w, rtol=0, atol=1e-9 * max(1.0, np.abs(w).max()))
