@@ -128,3 +128,61 @@ def test_detect_gives_the_chosen_poses_to_add(placed, tiny_ckpt, tmp_path, monke
                 assert got is None
             else:
                 np.testing.assert_allclose(got, w, rtol=0, atol=1e-9 * max(1.0, np.abs(w).max()))
+
+
+def test_database_keeps_the_dataset_poses_whatever_the_odometry(placed, tiny_ckpt, tmp_path):
+    """--database with wheel or no odometry saves seq.poses of the streamed frames, as --odometry dataset does."""
+    seq = load_sequence(placed)
+    dbs = {}
+    for choice in ("dataset", "wheel", "none"):
+        dbs[choice] = tmp_path / f"db-{choice}"
+        out = tmp_path / f"{choice}.csv"
+        args = (placed, out, tiny_ckpt, False, None, 2, "exact", (None, None, None), dbs[choice], False, 6, "auto")
+        summary = _detect(*args, True, False, odometry=choice)
+        assert summary["database"] == str(dbs[choice]) and summary["frames"] == 6
+    for choice, db in dbs.items():
+        saved = np.load(db / "poses.npy")
+        assert saved.dtype == np.float64
+        np.testing.assert_array_equal(saved, seq.poses[:6])
+        # nothing else differs from the --odometry dataset database
+        for f in db.iterdir():
+            if f.is_file():
+                assert f.read_bytes() == (dbs["dataset"] / f.name).read_bytes(), (choice, f.name)
+
+
+def test_database_with_odometry_refused_without_finite_dataset_poses(placed, tiny_ckpt, tmp_path, monkeypatch, capsys):
+    """A frame without a finite dataset pose: --database with --odometry wheel is one error line, nothing written."""
+    import orchnet.data
+    from orchnet.cli import main
+
+    original = orchnet.data.load_sequence
+
+    def nan_pose(*args, **kwargs):
+        seq = original(*args, **kwargs)
+        seq.poses = seq.poses.copy()
+        seq.poses[4, 0, 3] = np.nan
+        return seq
+
+    monkeypatch.setattr(orchnet.data, "load_sequence", nan_pose)
+    db, out = tmp_path / "db", tmp_path / "l.csv"
+    for choice in ("wheel", "none"):
+        cmd = ["detect", "--dataset", str(placed), "--out", str(out), "--checkpoint", str(tiny_ckpt)]
+        with pytest.raises(SystemExit) as exit_:
+            main([*cmd, "--max-frames", "6", "--odometry", choice, "--database", str(db), "--no-progress"])
+        assert exit_.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: --database with --odometry {choice}: {placed}: frame 4 has no finite pose")
+        assert len(err.strip().splitlines()) == 1
+        assert not db.exists() and not out.exists()
+    # frames past --max-frames do not count; and --odometry dataset saves the frame without a pose as NaN
+    main(
+        ["detect", "--dataset", str(placed), "--out", str(out), "--checkpoint", str(tiny_ckpt), "--max-frames", "4"]
+        + ["--odometry", "wheel", "--database", str(db), "--no-progress"]
+    )
+    np.testing.assert_array_equal(np.load(db / "poses.npy"), original(placed).poses[:4])
+    main(
+        ["detect", "--dataset", str(placed), "--out", str(tmp_path / "d.csv"), "--checkpoint", str(tiny_ckpt)]
+        + ["--max-frames", "6", "--database", str(tmp_path / "db-d"), "--no-progress"]
+    )
+    saved = np.load(tmp_path / "db-d" / "poses.npy")
+    assert np.isnan(saved[4]).all() and np.isfinite(np.delete(saved, 4, axis=0)).all()

@@ -344,6 +344,51 @@ def test_detect_odometry_errors(tmp_path, tiny_orchard):
     r = orchnet("detect", "--dataset", bare, "--out", out, "--odometry", "wheel")
     assert r.returncode == 2 and str(bare / "wheel_odometry.txt") in r.stderr, r.stderr
     assert f"{len(lines) - 2} wheel odometry lines for {len(lines)} sweeps" in r.stderr
-    r = orchnet("detect", "--dataset", bare, "--out", out, "--odometry", "none", "--database", tmp_path / "db")
-    assert r.returncode == 2 and "--database with --odometry none" in r.stderr, r.stderr
+    # with --database too: the wheel file's error, and neither the loops nor the database folder written
+    r = orchnet("detect", "--dataset", bare, "--out", out, "--odometry", "wheel", "--database", tmp_path / "db")
+    assert r.returncode == 2 and str(bare / "wheel_odometry.txt") in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
     assert not out.exists() and not (tmp_path / "db").exists()
+
+
+def test_detect_wheel_odometry_saves_a_map_scored_with_the_dataset_poses(tmp_path, tiny_ckpt, tiny_orchard):
+    """--database with --odometry wheel saves the dataset's poses: next season's --map run scores against them."""
+    from orchnet.data import load_sequence
+
+    # autumn's wheel odometry in a frame far from the dataset's (turned, hundreds of metres off): a map that
+    # kept these poses would find no true loop for any summer query
+    autumn = _dataset_copy(tiny_orchard["autumn"], tmp_path / "autumn")
+    wheel = np.loadtxt(autumn / "wheel_odometry.txt")
+    c, s = np.cos(-1.0), np.sin(-1.0)
+    x, y = c * wheel[:, 0] - s * wheel[:, 1] - 400.0, s * wheel[:, 0] + c * wheel[:, 1] + 700.0
+    np.savetxt(autumn / "wheel_odometry.txt", np.c_[x, y, wheel[:, 2] - 1.0], fmt="%.6f")
+    common = ["--checkpoint", tiny_ckpt, "--top-k", "2", "--json", "--no-progress"]
+    dbs = {}
+    for choice in ("wheel", "dataset"):
+        dbs[choice] = tmp_path / f"db-{choice}"
+        args = ["--dataset", autumn, "--out", tmp_path / f"{choice}.csv", "--database", dbs[choice]]
+        r = orchnet("detect", *args, "--max-frames", "25", "--odometry", choice, *common)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["database"] == str(dbs[choice])
+    saved = np.load(dbs["wheel"] / "poses.npy")
+    np.testing.assert_array_equal(saved, np.load(dbs["dataset"] / "poses.npy"))
+    np.testing.assert_array_equal(saved, load_sequence(autumn).poses[:25])
+    # the rest of the database does not depend on the odometry either
+    names = sorted(p.name for p in dbs["wheel"].iterdir())
+    assert names == sorted(p.name for p in dbs["dataset"].iterdir()) and "detector.json" in names
+    for name in names:
+        if (dbs["wheel"] / name).is_file():
+            assert (dbs["wheel"] / name).read_bytes() == (dbs["dataset"] / name).read_bytes(), name
+    # next season, querying the wheel run's map: scored against the two datasets' own poses
+    summer = tiny_orchard["summer"]
+    out = tmp_path / "summer.csv"
+    r = orchnet("detect", "--map", dbs["wheel"], "--dataset", summer, "--out", out, "--max-frames", "20", *common)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    m, q = summary["metrics"], load_sequence(summer)
+    assert m is not None and summary["accepted"] == len(summary["loops"]) == 20  # no verification: every top-1
+    diff = saved[None, :, :3, 3] - q.positions[:20, None]
+    across = np.abs(np.einsum("qmk,qk->qm", diff, q.poses[:20, :3, 1]))
+    positive = (np.linalg.norm(diff, axis=2) < m["r_th"]) & (across < q.meta["sim"]["row_spacing_m"] / 2)
+    assert m["anchors"] == int(positive.any(axis=1).sum()) > 0
+    assert m["true_positives"] == sum(bool(positive[lp["query"], lp["match"]]) for lp in summary["loops"])

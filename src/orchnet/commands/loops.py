@@ -187,7 +187,13 @@ def register(app: typer.Typer) -> None:
         r_th: Optional[float] = r_th_option(),
         window: Optional[int] = window_option("Frames excluded before each scan and anchor"),
         warmup: Optional[int] = warmup_option(),
-        database: Optional[Path] = typer.Option(None, "--database", help="Also save the detector database here."),
+        database: Optional[Path] = typer.Option(
+            None,
+            "--database",
+            help="Also save the detector database here. Its poses.npy holds the dataset's own poses whatever "
+            "--odometry, so a later --map run scores against them (with --odometry wheel or none every streamed "
+            "frame needs a finite one).",
+        ),
         map_db: Optional[Path] = typer.Option(
             None,
             "--map",
@@ -221,7 +227,7 @@ def register(app: typer.Typer) -> None:
             help="Poses the detector's odometry rules get: dataset (its poses), wheel (its wheel_odometry.txt, "
             "drifting as a robot's) or none (rules off). Scoring always uses the dataset's poses. With --map "
             "the queries' odometry may lie in its own frame (the map-to-odometry offset comes from the accepted "
-            "loops); --database keeps dataset poses only (a later --map run scores against them).",
+            "loops). --database saves the dataset's poses.",
         ),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
         progress: bool = progress_option(),
@@ -248,12 +254,6 @@ def register(app: typer.Typer) -> None:
             )
         if odometry not in ODOMETRY_CHOICES:
             raise ConfigError(f"--odometry {odometry}: expected one of {', '.join(ODOMETRY_CHOICES)}")
-        if database is not None and odometry != "dataset":
-            # the database stores the poses given to add(), and a later --map run scores against them
-            raise ConfigError(
-                f"--database with --odometry {odometry}: a saved map keeps the poses the detector got, which "
-                "later --map runs score against; save it with --odometry dataset"
-            )
         alias_flags = {"margin": margin, "sequence_length": sequence_length, "row_spacing": row_spacing}
         alias_flags = {k: v for k, v in alias_flags.items() if v is not None}
         if no_aliasing:
@@ -343,6 +343,7 @@ def _detect(
 
     from orchnet.commands.gt_options import resolve
     from orchnet.data import load_sequence
+    from orchnet.errors import ConfigError
     from orchnet.loops.detector import LoopDetector, check_database_folder
     from orchnet.utils.io import guarded_output_file
     from orchnet.utils.progress import track
@@ -358,6 +359,19 @@ def _detect(
 
     seq = load_sequence(dataset, format=format)
     odo_poses = detect_poses(seq, odometry)  # a bad wheel file fails here, before any work or output
+    n = len(seq) if max_frames is None else min(len(seq), max_frames)
+    db_poses = None
+    if database is not None and odometry != "dataset":
+        # a saved map keeps the dataset's poses, not the odometry the detector ran on: a later --map
+        # run scores its loops against the map's poses
+        db_poses = np.asarray(seq.poses[:n], dtype=np.float64)
+        bad = ~np.isfinite(db_poses).all(axis=(1, 2))
+        if bad.any():
+            raise ConfigError(
+                f"--database with --odometry {odometry}: {dataset}: frame {int(np.argmax(bad))} has no finite "
+                "pose, and a saved map keeps the dataset's poses (later --map runs score against them); "
+                "save it with --odometry dataset"
+            )
     _, gt = resolve(seq, None, *gt_flags)
     flags = dict(alias_flags or {})
     if "row_spacing" not in flags:
@@ -382,7 +396,6 @@ def _detect(
             max_distance=None if verify else threshold,
         )
     det.set_aliasing(det.aliasing.replace(**flags))
-    n = len(seq) if max_frames is None else min(len(seq), max_frames)
     accepted = []
     reasons: dict[str, int] = {}
     mode = "query" if map_db is not None else "insert"
@@ -406,7 +419,7 @@ def _detect(
     with guarded_output_file(out, overwrite=overwrite) as tmp:
         tmp.write_text(loops_csv(accepted))
     if database is not None:
-        det.save(database, overwrite=overwrite, lock=False)
+        det.save(database, overwrite=overwrite, lock=False, poses=db_poses)
     part = seq.subset(np.arange(n)) if n < len(seq) else seq
     if map_db is None:
         metrics = loop_metrics(accepted, part, gt)

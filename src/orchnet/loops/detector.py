@@ -599,23 +599,45 @@ class LoopDetector:
             "aliasing": self.aliasing.to_dict(),
         }
 
-    def save(self, folder: str | Path, overwrite: bool = False, lock: bool = True) -> Path:
+    def save(
+        self, folder: str | Path, overwrite: bool = False, lock: bool = True, poses: np.ndarray | None = None
+    ) -> Path:
         """Write the database to `folder` in one atomic swap (see the module docstring); returns the folder.
 
         An existing database is replaced only with overwrite=True, and then only orchnet's own files
         (other files in the folder are kept); a non-empty folder that is not a loop database is
         refused. The folder's output lock is held while writing (`lock=False` when the caller holds it).
+        `poses`, (N, 4, 4) finite, one per stored frame, are saved in poses.npy (float64) instead of
+        the poses given to add(), e.g. a dataset's own poses when the detector ran on drifting odometry;
+        the detector itself keeps its poses. Bad `poses` are a DataError before anything is written.
         """
         from orchnet.utils.io import output_lock
 
         folder = Path(folder)
+        saved = self.poses if poses is None else self._check_saved_poses(poses, folder)
         check_database_folder(folder, overwrite, flag="the database folder")
         if not lock:
-            return self._write(folder, overwrite)
+            return self._write(folder, overwrite, saved)
         with output_lock(folder, flag="database folder"):
-            return self._write(folder, overwrite)
+            return self._write(folder, overwrite, saved)
 
-    def _write(self, folder: Path, overwrite: bool) -> Path:
+    def _check_saved_poses(self, poses: Any, folder: Path) -> np.ndarray:
+        """`poses` for save() as an (N, 4, 4) float64 array; DataError unless it is one finite pose per frame."""
+        want = f"expected ({self._n}, 4, 4) finite float poses, one per stored frame"
+        try:
+            arr = np.asarray(poses)
+        except (TypeError, ValueError) as exc:  # ragged nested lists
+            raise DataError(f"{folder}: poses to save: {want}, got {type(poses).__name__} ({exc})") from None
+        if arr.dtype.kind not in "fiu":
+            raise DataError(f"{folder}: poses to save: {want}, got a {arr.dtype} array")
+        if arr.shape != (self._n, 4, 4):
+            raise DataError(f"{folder}: poses to save: {want}, got shape {arr.shape}")
+        bad = ~np.isfinite(arr).all(axis=(1, 2))
+        if bad.any():
+            raise DataError(f"{folder}: poses to save: {want}; pose {int(np.argmax(bad))} has NaN or inf values")
+        return arr.astype(np.float64)
+
+    def _write(self, folder: Path, overwrite: bool, poses: np.ndarray) -> Path:
         from orchnet.utils.io import atomic_dir
 
         check_database_folder(folder, overwrite)  # again, now that the folder is locked
@@ -623,7 +645,7 @@ class LoopDetector:
         # atomic_dir keeps the files orchnet did not write (its marker names its own)
         with atomic_dir(folder, overwrite=True) as tmp:
             np.save(tmp / "descriptors.npy", self._desc[: self._n])
-            np.save(tmp / "poses.npy", self.poses)
+            np.save(tmp / "poses.npy", poses)
             np.save(tmp / "timestamps.npy", self.timestamps)
             if settings["has_scans"]:
                 sizes = np.array([len(s.cloud) for s in self._scans], dtype=np.int64)
