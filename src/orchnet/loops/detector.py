@@ -7,9 +7,10 @@ Frames enter the search index once they leave the window. Approximate indexes (H
 propose ids: every returned candidate carries its exact L2 distance.
 
 A database is saved as plain files (no pickle): detector.json (settings, the model's config and a
-hash of its weights), descriptors.npy (N, K) float32, poses.npy (N, 4, 4) float64 (the poses given to add(), or those passed to save(poses=...)) and
-timestamps.npy (N,) float64 (NaN where not given), and, when verification was on, the voxelised
-scans (clouds.npy, cloud_offsets.npy) and Scan Context grids (grids.npy) the verifier needs.
+hash of its weights), descriptors.npy (N, K) float32, poses.npy (N, 4, 4) float64 (the poses given to
+add(), or those passed to save(poses=...)) and timestamps.npy (N,) float64 (NaN where not given), and,
+when verification was on, the voxelised scans (clouds.npy, cloud_offsets.npy) and Scan Context grids
+(grids.npy) the verifier needs.
 `save` never replaces an existing database without overwrite=True and never writes into a folder
 that holds something other than a database; `load` checks every field and array it reads.
 """
