@@ -51,6 +51,22 @@ def tiny_orchard(tmp_path_factory) -> dict[str, Path]:
     return simulate(out, preset="tiny", season="both", seed=0)
 
 
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """An untrained model of the `tiny` config (torch seed 0) saved as a checkpoint: a detector's weights for tests."""
+    import torch
+
+    from orchnet.config import load_config
+    from orchnet.models import build_model_from_config
+    from orchnet.train.checkpoint import save_checkpoint
+
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("tiny_checkpoint") / "tiny.pt"
+    save_checkpoint(path, build_model_from_config(cfg.model), cfg)
+    return path
+
+
 @pytest.fixture(scope="module")
 def trained_run(tiny_orchard, tmp_path_factory) -> Path:
     """A finished two-step tiny run on the tiny autumn dataset, trained through the installed `orchnet`."""

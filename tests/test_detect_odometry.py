@@ -86,22 +86,7 @@ def test_wheel_file_missing_or_short_names_the_file(placed):
     assert detect_poses(seq, "dataset") is seq.poses  # the other choices do not need the file
 
 
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory) -> Path:
-    import torch
-
-    from orchnet.config import load_config
-    from orchnet.models import build_model_from_config
-    from orchnet.train.checkpoint import save_checkpoint
-
-    cfg = load_config("tiny")
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("odometry") / "tiny.pt"
-    save_checkpoint(path, build_model_from_config(cfg.model), cfg)
-    return path
-
-
-def test_detect_gives_the_chosen_poses_to_add(placed, tiny_ckpt, tmp_path, monkeypatch):
+def test_detect_gives_the_chosen_poses_to_add(placed, tiny_checkpoint, tmp_path, monkeypatch):
     """The poses the command hands LoopDetector.add, recorded there, for each choice."""
     from orchnet.loops.detector import LoopDetector
 
@@ -119,7 +104,7 @@ def test_detect_gives_the_chosen_poses_to_add(placed, tiny_ckpt, tmp_path, monke
     for choice, want in expected.items():
         seen.clear()
         out = tmp_path / f"{choice}.csv"
-        args = (placed, out, tiny_ckpt, False, None, 2, "exact", (None, None, None), None, False, 6, "auto")
+        args = (placed, out, tiny_checkpoint, False, None, 2, "exact", (None, None, None), None, False, 6, "auto")
         summary = _detect(*args, True, False, odometry=choice)
         assert summary["odometry"] == choice and summary["frames"] == 6 and out.is_file()
         assert len(seen) == 6
@@ -130,14 +115,27 @@ def test_detect_gives_the_chosen_poses_to_add(placed, tiny_ckpt, tmp_path, monke
                 np.testing.assert_allclose(got, w, rtol=0, atol=1e-9 * max(1.0, np.abs(w).max()))
 
 
-def test_database_keeps_the_dataset_poses_whatever_the_odometry(placed, tiny_ckpt, tmp_path):
+def test_database_keeps_the_dataset_poses_whatever_the_odometry(placed, tiny_checkpoint, tmp_path):
     """--database with wheel or no odometry saves seq.poses of the streamed frames, as --odometry dataset does."""
     seq = load_sequence(placed)
     dbs = {}
     for choice in ("dataset", "wheel", "none"):
         dbs[choice] = tmp_path / f"db-{choice}"
         out = tmp_path / f"{choice}.csv"
-        args = (placed, out, tiny_ckpt, False, None, 2, "exact", (None, None, None), dbs[choice], False, 6, "auto")
+        args = (
+            placed,
+            out,
+            tiny_checkpoint,
+            False,
+            None,
+            2,
+            "exact",
+            (None, None, None),
+            dbs[choice],
+            False,
+            6,
+            "auto",
+        )
         summary = _detect(*args, True, False, odometry=choice)
         assert summary["database"] == str(dbs[choice]) and summary["frames"] == 6
     for choice, db in dbs.items():
@@ -150,7 +148,9 @@ def test_database_keeps_the_dataset_poses_whatever_the_odometry(placed, tiny_ckp
                 assert f.read_bytes() == (dbs["dataset"] / f.name).read_bytes(), (choice, f.name)
 
 
-def test_database_with_odometry_refused_without_finite_dataset_poses(placed, tiny_ckpt, tmp_path, monkeypatch, capsys):
+def test_database_with_odometry_refused_without_finite_dataset_poses(
+    placed, tiny_checkpoint, tmp_path, monkeypatch, capsys
+):
     """A frame without a finite dataset pose: --database with --odometry wheel is one error line, nothing written."""
     import orchnet.data
     from orchnet.cli import main
@@ -166,7 +166,7 @@ def test_database_with_odometry_refused_without_finite_dataset_poses(placed, tin
     monkeypatch.setattr(orchnet.data, "load_sequence", nan_pose)
     db, out = tmp_path / "db", tmp_path / "l.csv"
     for choice in ("wheel", "none"):
-        cmd = ["detect", "--dataset", str(placed), "--out", str(out), "--checkpoint", str(tiny_ckpt)]
+        cmd = ["detect", "--dataset", str(placed), "--out", str(out), "--checkpoint", str(tiny_checkpoint)]
         with pytest.raises(SystemExit) as exit_:
             main([*cmd, "--max-frames", "6", "--odometry", choice, "--database", str(db), "--no-progress"])
         assert exit_.value.code == 2
@@ -176,12 +176,22 @@ def test_database_with_odometry_refused_without_finite_dataset_poses(placed, tin
         assert not db.exists() and not out.exists()
     # frames past --max-frames do not count; and --odometry dataset saves the frame without a pose as NaN
     main(
-        ["detect", "--dataset", str(placed), "--out", str(out), "--checkpoint", str(tiny_ckpt), "--max-frames", "4"]
+        [
+            "detect",
+            "--dataset",
+            str(placed),
+            "--out",
+            str(out),
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--max-frames",
+            "4",
+        ]
         + ["--odometry", "wheel", "--database", str(db), "--no-progress"]
     )
     np.testing.assert_array_equal(np.load(db / "poses.npy"), original(placed).poses[:4])
     main(
-        ["detect", "--dataset", str(placed), "--out", str(tmp_path / "d.csv"), "--checkpoint", str(tiny_ckpt)]
+        ["detect", "--dataset", str(placed), "--out", str(tmp_path / "d.csv"), "--checkpoint", str(tiny_checkpoint)]
         + ["--max-frames", "6", "--database", str(tmp_path / "db-d"), "--no-progress"]
     )
     saved = np.load(tmp_path / "db-d" / "poses.npy")

@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 BIN = Path(sys.executable).parent / "orchnet"
 
@@ -18,33 +17,20 @@ def orchnet(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([*exe, *map(str, args)], capture_output=True, text=True)
 
 
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    import torch
-
-    from orchnet.config import load_config
-    from orchnet.models import build_model_from_config
-    from orchnet.train.checkpoint import save_checkpoint
-
-    cfg = load_config("tiny")
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("loops_cli") / "tiny.pt"
-    save_checkpoint(path, build_model_from_config(cfg.model), cfg)
-    return path
-
-
-def test_describe_then_eval_descriptors_reproduces_eval(tmp_path, tiny_ckpt, tiny_orchard):
+def test_describe_then_eval_descriptors_reproduces_eval(tmp_path, tiny_checkpoint, tiny_orchard):
     data = tiny_orchard["autumn"]
     out = tmp_path / "desc.npy"
-    r = orchnet("describe", "--checkpoint", tiny_ckpt, "--dataset", data, "--out", out, "--no-progress")
+    r = orchnet("describe", "--checkpoint", tiny_checkpoint, "--dataset", data, "--out", out, "--no-progress")
     assert r.returncode == 0, r.stderr
     desc = np.load(out)
     from orchnet.data import load_sequence
     from orchnet.inference import describe, load_model
 
-    model, cfg = load_model(tiny_ckpt)
+    model, cfg = load_model(tiny_checkpoint)
     np.testing.assert_allclose(desc, describe(model, load_sequence(data), cfg.model, progress=False), atol=2e-6)
-    ev = orchnet("eval", "--checkpoint", tiny_ckpt, "--dataset", data, "--anchors", "all", "--json", "--no-progress")
+    ev = orchnet(
+        "eval", "--checkpoint", tiny_checkpoint, "--dataset", data, "--anchors", "all", "--json", "--no-progress"
+    )
     assert ev.returncode == 0, ev.stderr
     ed = orchnet("eval-descriptors", "--descriptors", out, "--dataset", data, "--json")
     assert ed.returncode == 0, ed.stderr
@@ -53,13 +39,13 @@ def test_describe_then_eval_descriptors_reproduces_eval(tmp_path, tiny_ckpt, tin
     assert a["recall"] == b["recall"] and a["recall_1pct"] == b["recall_1pct"] and a["max_f1"] == b["max_f1"]
 
 
-def test_detect_writes_loops_and_scores_them(tmp_path, tiny_ckpt, tiny_orchard):
+def test_detect_writes_loops_and_scores_them(tmp_path, tiny_checkpoint, tiny_orchard):
     data = tiny_orchard["autumn"]
     out = tmp_path / "loops.csv"
     r = orchnet(
         "detect",
         "--checkpoint",
-        tiny_ckpt,
+        tiny_checkpoint,
         "--dataset",
         data,
         "--out",
@@ -100,12 +86,12 @@ def test_detect_writes_loops_and_scores_them(tmp_path, tiny_ckpt, tiny_orchard):
     assert (tmp_path / "db" / "detector.json").is_file()
 
 
-def test_detect_without_verify_accepts_top1(tmp_path, tiny_ckpt, tiny_orchard):
+def test_detect_without_verify_accepts_top1(tmp_path, tiny_checkpoint, tiny_orchard):
     out = tmp_path / "loops.csv"
     r = orchnet(
         "detect",
         "--checkpoint",
-        tiny_ckpt,
+        tiny_checkpoint,
         "--dataset",
         tiny_orchard["autumn"],
         "--out",
@@ -123,7 +109,7 @@ def test_detect_without_verify_accepts_top1(tmp_path, tiny_ckpt, tiny_orchard):
     assert all(line.split(",")[3] == "nan" for line in lines)
 
 
-def test_cli_errors_are_one_line_exit_2(tmp_path, tiny_ckpt, tiny_orchard):
+def test_cli_errors_are_one_line_exit_2(tmp_path, tiny_checkpoint, tiny_orchard):
     r = orchnet(
         "describe",
         "--checkpoint",
@@ -135,12 +121,14 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, tiny_ckpt, tiny_orchard):
     )
     assert r.returncode == 2 and r.stderr.startswith("error: ") and "missing.pt" in r.stderr
     assert not (tmp_path / "d.npy").exists()
-    r = orchnet("detect", "--checkpoint", tiny_ckpt, "--dataset", tmp_path / "nowhere", "--out", tmp_path / "l.csv")
+    r = orchnet(
+        "detect", "--checkpoint", tiny_checkpoint, "--dataset", tmp_path / "nowhere", "--out", tmp_path / "l.csv"
+    )
     assert r.returncode == 2 and "nowhere" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     r = orchnet(
         "detect",
         "--checkpoint",
-        tiny_ckpt,
+        tiny_checkpoint,
         "--dataset",
         tiny_orchard["autumn"],
         "--out",
@@ -153,7 +141,7 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, tiny_ckpt, tiny_orchard):
     r = orchnet(
         "detect",
         "--checkpoint",
-        tiny_ckpt,
+        tiny_checkpoint,
         "--dataset",
         tiny_orchard["autumn"],
         "--out",
@@ -191,9 +179,9 @@ def test_shipped_model_is_the_default(tmp_path, tiny_orchard):
     assert lines[0] == ",".join(CSV_HEADER) and len(lines) == 1 + 40 - window - 1
 
 
-def test_detect_map_queries_last_seasons_database(tmp_path, tiny_ckpt, tiny_orchard):
+def test_detect_map_queries_last_seasons_database(tmp_path, tiny_checkpoint, tiny_orchard):
     db = tmp_path / "autumn-db"
-    common = ["--checkpoint", tiny_ckpt, "--verify", "--threshold", "0.5", "--top-k", "2", "--json"]
+    common = ["--checkpoint", tiny_checkpoint, "--verify", "--threshold", "0.5", "--top-k", "2", "--json"]
     r = orchnet(
         "detect",
         "--dataset",
@@ -255,13 +243,13 @@ def test_detect_map_queries_last_seasons_database(tmp_path, tiny_ckpt, tiny_orch
     assert r.returncode == 2 and "--margin" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-def test_detect_workers_give_the_same_loops(tmp_path, tiny_ckpt, tiny_orchard):
+def test_detect_workers_give_the_same_loops(tmp_path, tiny_checkpoint, tiny_orchard):
     """--workers 1 shares the registrations with a worker process: the same loops, byte for byte."""
     data = tiny_orchard["autumn"]
     outs = []
     for workers in ("0", "1"):
         out = tmp_path / f"loops{workers}.csv"
-        args = ["detect", "--checkpoint", tiny_ckpt, "--dataset", data, "--out", out, "--verify"]
+        args = ["detect", "--checkpoint", tiny_checkpoint, "--dataset", data, "--out", out, "--verify"]
         args += ["--threshold", "0.5", "--top-k", "2", "--max-frames", "70", "--no-aliasing", "--workers", workers]
         r = orchnet(*args)
         assert r.returncode == 0, r.stderr
@@ -284,9 +272,19 @@ def _dataset_copy(src: Path, dst: Path, skip: tuple[str, ...] = ()) -> Path:
     return dst
 
 
-def test_detect_odometry_choices_are_scored_against_the_dataset(tmp_path, tiny_ckpt, tiny_orchard):
+def test_detect_odometry_choices_are_scored_against_the_dataset(tmp_path, tiny_checkpoint, tiny_orchard):
     """dataset, none and (querying a map) wheel each run; the score stays the dataset's whatever the odometry."""
-    common = ["--checkpoint", tiny_ckpt, "--verify", "--threshold", "0.5", "--top-k", "2", "--json", "--no-progress"]
+    common = [
+        "--checkpoint",
+        tiny_checkpoint,
+        "--verify",
+        "--threshold",
+        "0.5",
+        "--top-k",
+        "2",
+        "--json",
+        "--no-progress",
+    ]
     autumn = tiny_orchard["autumn"]
     db = tmp_path / "db"
     runs = {}
@@ -351,7 +349,7 @@ def test_detect_odometry_errors(tmp_path, tiny_orchard):
     assert not out.exists() and not (tmp_path / "db").exists()
 
 
-def test_detect_wheel_odometry_saves_a_map_scored_with_the_dataset_poses(tmp_path, tiny_ckpt, tiny_orchard):
+def test_detect_wheel_odometry_saves_a_map_scored_with_the_dataset_poses(tmp_path, tiny_checkpoint, tiny_orchard):
     """--database with --odometry wheel saves the dataset's poses: next season's --map run scores against them."""
     from orchnet.data import load_sequence
 
@@ -362,7 +360,7 @@ def test_detect_wheel_odometry_saves_a_map_scored_with_the_dataset_poses(tmp_pat
     c, s = np.cos(-1.0), np.sin(-1.0)
     x, y = c * wheel[:, 0] - s * wheel[:, 1] - 400.0, s * wheel[:, 0] + c * wheel[:, 1] + 700.0
     np.savetxt(autumn / "wheel_odometry.txt", np.c_[x, y, wheel[:, 2] - 1.0], fmt="%.6f")
-    common = ["--checkpoint", tiny_ckpt, "--top-k", "2", "--json", "--no-progress"]
+    common = ["--checkpoint", tiny_checkpoint, "--top-k", "2", "--json", "--no-progress"]
     dbs = {}
     for choice in ("wheel", "dataset"):
         dbs[choice] = tmp_path / f"db-{choice}"

@@ -14,21 +14,6 @@ N = 8
 
 
 @pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    import torch
-
-    from orchnet.config import load_config
-    from orchnet.models import build_model_from_config
-    from orchnet.train.checkpoint import save_checkpoint
-
-    cfg = load_config("tiny")
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("save_poses") / "tiny.pt"
-    save_checkpoint(path, build_model_from_config(cfg.model), cfg)
-    return path
-
-
-@pytest.fixture(scope="module")
 def autumn(tiny_orchard):
     from orchnet.data import load_sequence
 
@@ -45,11 +30,11 @@ def drifted(poses: np.ndarray) -> np.ndarray:
 
 
 @pytest.fixture
-def det(tiny_model, autumn):
+def det(tiny_checkpoint, autumn):
     """A detector fed N scans: the dataset's poses drifted, frame 2 without a pose (NaN in det.poses)."""
     from orchnet.loops import LoopDetector
 
-    d = LoopDetector.from_checkpoint(tiny_model, window=WINDOW, top_k=2)
+    d = LoopDetector.from_checkpoint(tiny_checkpoint, window=WINDOW, top_k=2)
     given = drifted(autumn.poses[:N])
     for i in range(N):
         d.add(autumn.scan(i), pose=None if i == 2 else given[i], timestamp=float(autumn.timestamps[i]))
@@ -75,7 +60,7 @@ def test_default_keeps_the_poses_given_to_add(det, autumn, tmp_path):
     np.testing.assert_array_equal(np.load(tmp_path / "db" / "poses.npy"), want)
 
 
-def test_poses_replace_only_poses_npy(det, autumn, tiny_model, tmp_path):
+def test_poses_replace_only_poses_npy(det, autumn, tiny_checkpoint, tmp_path):
     from orchnet.loops import LoopDetector
 
     before = det.poses.copy()
@@ -93,7 +78,7 @@ def test_poses_replace_only_poses_npy(det, autumn, tiny_model, tmp_path):
     assert set(a) == set(b) and "detector.json" in a
     assert {k for k in a if a[k] != b[k]} == {"poses.npy"}
     # load returns them, and the loaded detector carries on like the saved one
-    loaded = LoopDetector.load(tmp_path / "db", tiny_model)
+    loaded = LoopDetector.load(tmp_path / "db", tiny_checkpoint)
     np.testing.assert_array_equal(loaded.poses, truth)
     np.testing.assert_array_equal(loaded.descriptors, det.descriptors)
     # integer poses (identities) are stored as float64
