@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from orchnet.localize.gate import BeliefGate
 from orchnet.localize.gridmap import GridMap
 from orchnet.localize.odometry import compose_se2, relative_se2, wrap_angle
 from orchnet.localize.proposals import LoopProposer
@@ -238,6 +239,18 @@ class Amcl:
         self._estimate = np.zeros(3)
         self._updates = 0
         self._force_update = True
+        self._odom_now: np.ndarray | None = None
+        self._path = 0.0  # odometry path length so far, metres
+        self.converged_mass = 0.0  # weight within loop_gate_m of the estimate at the last update
+        self.gate: BeliefGate | None = None
+        if proposer is not None and cfg.loop_gate:
+            self.gate = BeliefGate(
+                cfg.loop_gate_m,
+                cfg.loop_gate_k,
+                cfg.loop_gate_agree_m,
+                cfg.loop_gate_agree_drift,
+                cfg.loop_gate_expire_m,
+            )
 
     # --- initialisation ---
     def uniform_particles(self, n: int) -> np.ndarray:
@@ -294,6 +307,9 @@ class Amcl:
         poses, scores = self.proposer.propose(query)  # type: ignore[union-attr]
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
         scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+        if self.gate is not None and len(poses) and self._odom_now is not None:
+            keep = self.gate.decide(poses, self._estimate, self.converged, self._odom_now, self._path).keep
+            poses, scores = poses[keep], scores[keep]
         if n == 0 or len(poses) == 0 or not np.isfinite(scores).all() or scores.sum() <= 0:
             return np.zeros((0, 3))
         idx = low_variance_indices(scores / scores.sum(), n, self.rng)
@@ -339,6 +355,11 @@ class Amcl:
         self._force_update = False
         return n_loop, n_rand
 
+    @property
+    def converged(self) -> bool:
+        """Whether the belief is concentrated: loop_gate_mass of the weight within loop_gate_m of the estimate."""
+        return self.converged_mass >= self.cfg.loop_gate_mass
+
     def estimate(self) -> np.ndarray:
         """(3,) current pose estimate (heaviest cluster, updated at each filter update, carried by odometry between)."""
         return self._estimate.copy()
@@ -354,6 +375,9 @@ class Amcl:
         if self._odom_ref is None:
             self._odom_ref = odom.copy()
             self._estimate_odom = odom.copy()
+        if self._odom_now is not None:
+            self._path += float(np.hypot(odom[0] - self._odom_now[0], odom[1] - self._odom_now[1]))
+        self._odom_now = odom.copy()
         delta = relative_se2(self._odom_ref, odom)
         moved = np.hypot(delta[0], delta[1]) >= cfg.update_min_d or abs(delta[2]) >= cfg.update_min_a
         n_loop = n_rand = 0
@@ -371,6 +395,8 @@ class Amcl:
             self.sensor_update(points)
             self._estimate = weighted_mode_estimate(self.particles, self.weights)
             self._estimate_odom = odom.copy()
+            d = np.hypot(self.particles[:, 0] - self._estimate[0], self.particles[:, 1] - self._estimate[1])
+            self.converged_mass = float(self.weights[d <= cfg.loop_gate_m].sum())
             self._updates += 1
             if self._updates % cfg.resample_interval == 0:
                 n_loop, n_rand = self.resample(query)

@@ -33,6 +33,24 @@ def converged_from(errors: np.ndarray, threshold: float, frames: int, start: int
     return int(start + hit[0]) if len(hit) else None
 
 
+def estimate_jumps(estimates: np.ndarray, odometry: np.ndarray) -> np.ndarray:
+    """(N,) metres the estimate moved from frame i-1 to i beyond what the odometry moved (0 at frame 0).
+
+    The odometry increment (any frame, (N, 3)) is applied to the previous estimate (N, 3, map
+    frame); the jump is the planar distance from there to the new estimate.
+    """
+    from orchnet.localize.odometry import compose_se2, relative_se2
+
+    est = np.asarray(estimates, dtype=np.float64)
+    odo = np.asarray(odometry, dtype=np.float64)
+    out = np.zeros(len(est))
+    if len(est) < 2:
+        return out
+    predicted = compose_se2(est[:-1], relative_se2(odo[:-1], odo[1:]))
+    out[1:] = np.hypot(est[1:, 0] - predicted[:, 0], est[1:, 1] - predicted[:, 1])
+    return out
+
+
 def in_row_share(grid: GridMap, xy: np.ndarray, fill_m: float) -> float:
     """Share of positions (N, >=2) inside the map's tree rows (GridMap.row_mask), i.e. driving through the trees."""
     if len(xy) == 0:
@@ -50,8 +68,12 @@ def summarize(
     frames: int,
     row_fill_m: float,
     kidnap_at: int | None = None,
+    odometry: np.ndarray | None = None,
 ) -> dict:
-    """All metrics of one trajectory (N, 3) against the reference (N, 3): a JSON-ready dict (seconds, metres)."""
+    """All metrics of one trajectory (N, 3) against the reference (N, 3): a JSON-ready dict (seconds, metres).
+
+    With the odometry (N, 3) the jumps of the estimate are scored too (see `jump_metrics`).
+    """
     err = position_errors(estimates, reference)
     conv = converged_from(err, threshold, frames, 0)
     end = kidnap_at if kidnap_at is not None else len(err)
@@ -62,7 +84,11 @@ def summarize(
         "localized_share": float(np.mean(err < threshold)) if len(err) else float("nan"),
         "converged_frame": conv,
         "converge_time_s": None if conv is None else float(timestamps[conv] - timestamps[0]),
+        # time localised once the filter has first converged (the kidnapping and its recovery included)
+        "localized_share_after_convergence": None if conv is None else float(np.mean(err[conv:] < threshold)),
     }
+    if odometry is not None:
+        out.update(jump_metrics(estimates, odometry, err, conv, threshold, kidnap_at))
     # after convergence (and before any kidnapping): the tracking accuracy
     if conv is not None and conv < end:
         out["ate_rmse_tracking_m"], out["ate_max_tracking_m"] = ate(err[conv:end])
@@ -75,6 +101,38 @@ def summarize(
         out["recovered_frame"] = rec
         out["recovery_time_s"] = None if rec is None else float(timestamps[rec] - timestamps[kidnap_at])
     out["final_error_m"] = float(err[-1]) if len(err) else float("nan")
+    return out
+
+
+def jump_metrics(
+    estimates: np.ndarray,
+    odometry: np.ndarray,
+    errors: np.ndarray,
+    converged: int | None,
+    threshold: float,
+    kidnap_at: int | None = None,
+) -> dict:
+    """Largest jumps of the estimate beyond the odometry (metres) after the first convergence.
+
+    `max_jump_m`: jumps away from a localised estimate (the previous frame within `threshold` of
+    the reference): a filter that leaves a correct belief, e.g. for a look-alike lane.
+    `max_jump_any_m`: every frame after convergence, so a recovery from the kidnapping counts too.
+    The kidnapping frame itself (the experiment moves the belief there) is never counted.
+    """
+    jumps = estimate_jumps(estimates, odometry)
+    out: dict = {"max_jump_m": None, "max_jump_any_m": None, "max_jump_frame": None}
+    if converged is None or converged + 1 >= len(jumps):
+        return out
+    frames = np.arange(converged + 1, len(jumps))
+    if kidnap_at is not None:
+        frames = frames[frames != kidnap_at]
+    if len(frames) == 0:
+        return out
+    out["max_jump_any_m"] = float(jumps[frames].max())
+    from_good = frames[np.asarray(errors)[frames - 1] < threshold]
+    if len(from_good):
+        worst = int(from_good[np.argmax(jumps[from_good])])
+        out["max_jump_m"], out["max_jump_frame"] = float(jumps[worst]), worst
     return out
 
 

@@ -151,8 +151,10 @@ class VerifiedProposer:
     scans; prepared scans are cached. Scores: the fitness of each proposed candidate.
 
     `aliasing` defaults to the detector's settings without the sequence test (sequence_length 0):
-    the particle filter already weighs proposals over time, and its proposals come at resampling
-    steps, not every frame; the odometry test does not apply (no poses are given). False turns
+    the particle filter already weighs proposals over time (and `orchnet.localize.gate` holds far
+    ones back), and its proposals come at resampling steps, not every frame. The odometry test
+    applies once `set_odometry` gave the query odometry poses (localize setting
+    `loop_odometry_check`). False turns
     the aliasing tests off (every accepted registration is proposed). `rejections` counts the
     reasons of the refused candidates.
     """
@@ -186,10 +188,25 @@ class VerifiedProposer:
         self.aliasing: AliasingSettings = aliasing
         self._filter = AliasingFilter(aliasing)
         self._db_cache: dict[int, object] = {}
+        self.odometry: np.ndarray | None = None  # (Q, 4, 4) query odometry poses for the odometry test
         self.registrations = 0
         self.lane_registrations = 0
         self.accepted = 0
         self.rejections: dict[str, int] = {}
+
+    def set_odometry(self, poses: np.ndarray | None) -> None:
+        """Query odometry poses, (Q, 3) planar x, y, theta or (Q, 4, 4), for the aliasing filter's odometry test."""
+        if poses is None:
+            self.odometry = None
+            return
+        from orchnet.localize.metrics import se2_to_matrices
+
+        p = np.asarray(poses, dtype=np.float64)
+        if p.ndim == 2 and p.shape[1] == 3:
+            p = se2_to_matrices(p)
+        if p.ndim != 3 or p.shape[1:] != (4, 4):
+            raise DataError(f"query odometry: expected (Q, 3) or (Q, 4, 4) poses, got shape {p.shape}")
+        self.odometry = p
 
     def _db(self, j: int):
         if j not in self._db_cache:
@@ -226,7 +243,10 @@ class VerifiedProposer:
             why = None if v.accepted else f"fitness: {v.fitness:.3f}, registration refused"
             cands.append(LoopCandidate(int(query), int(j), float(d), v.fitness, v.relative_pose, v.accepted, why))
         if self.aliasing.enabled:
-            kept = self._filter.step(int(query), None, cands, self._alternatives(q), lambda m: self.db_poses[m])
+            pose = None
+            if self.odometry is not None and self.aliasing.odometry and 0 <= int(query) < len(self.odometry):
+                pose = self.odometry[int(query)]
+            kept = self._filter.step(int(query), pose, cands, self._alternatives(q), lambda m: self.db_poses[m])
         else:
             kept = [c for c in cands if c.accepted]
         for c in cands:

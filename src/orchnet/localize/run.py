@@ -30,6 +30,7 @@ class FilterRun:
     n_injected: np.ndarray  # (N,) particles drawn from loop candidates at the frame
     seconds: float  # wall time of the filter (descriptors and odometry not included)
     metrics: dict = field(default_factory=dict)
+    gate: dict | None = None  # proposals by the belief gate's decision (near, unconverged, track, held)
 
 
 def subsample_points(points: np.ndarray, stride: int, rng: np.random.Generator) -> np.ndarray:
@@ -111,6 +112,7 @@ def run_filter(
         n_particles=counts,
         n_injected=injected,
         seconds=time.perf_counter() - t0,
+        gate=None if amcl.gate is None else dict(amcl.gate.counts),
     )
 
 
@@ -155,7 +157,10 @@ def compare(
             cfg.converged_frames,
             cfg.row_fill_m,
             cfg.kidnap_at,
+            odometry=odometry,
         )
+        if run.gate is not None:
+            run.metrics["gate"] = run.gate
         run.metrics["filter_hz"] = float(run.updated.sum() / run.seconds) if run.seconds > 0 else None
         run.metrics["mean_particles"] = float(run.n_particles.mean())
     return runs
@@ -179,6 +184,16 @@ def anchor_se2(odom: np.ndarray, first: np.ndarray) -> np.ndarray:
     return out
 
 
+def proposal_rejections(proposer, gate: dict | None) -> dict:
+    """Candidates refused by each rule: registration (fitness, translation), the aliasing tests (not_best,
+    lane_alias, ambiguous, odometry) and the belief gate (gate: far proposals held back from a converged filter)."""
+    out = {key: 0 for key in ("fitness", "translation", "not_best", "lane_alias", "ambiguous", "odometry")}
+    for key, n in getattr(proposer, "rejections", {}).items():
+        out[key] = out.get(key, 0) + int(n)
+    out["gate"] = int(gate["held"]) if gate else 0
+    return out
+
+
 def parse_range(text: str | None, n: int, what: str) -> np.ndarray:
     """Frame indices from a Python-style 'start:stop' slice of n frames (None: all)."""
     from orchnet.errors import ConfigError
@@ -197,6 +212,25 @@ def parse_range(text: str | None, n: int, what: str) -> np.ndarray:
     if len(idx) < 2:
         raise ConfigError(f"{what} '{text}' selects {len(idx)} of {n} frames: expected at least 2")
     return idx
+
+
+def proposal_aliasing(cfg: LocalizeConfig, row_spacing: float):
+    """The loop detector's aliasing settings for the localisation proposals (no sequence test; see VerifiedProposer).
+
+    `loop_unique` off keeps the filter but gives it no lane shifts and no margin, so only the
+    odometry test (`loop_odometry_check`) is left; both off switch the aliasing filter off.
+    """
+    from orchnet.loops.aliasing import AliasingSettings
+
+    unique = bool(cfg.loop_unique)
+    return AliasingSettings(
+        enabled=unique or bool(cfg.loop_odometry_check),
+        row_spacing=float(row_spacing),
+        lane_shifts=tuple(cfg.loop_lane_shifts) if unique else (),
+        margin=float(cfg.loop_unique_margin) if unique else 0.0,
+        odometry=bool(cfg.loop_odometry_check),
+        sequence_length=0,
+    )
 
 
 def checkpoint_proposer(
@@ -222,7 +256,7 @@ def checkpoint_proposer(
     )
     if cfg.loop_verify:
         from orchnet.localize.proposals import VerifiedProposer
-        from orchnet.loops.aliasing import DEFAULT_ROW_SPACING, AliasingSettings, row_spacing_of
+        from orchnet.loops.aliasing import DEFAULT_ROW_SPACING, row_spacing_of
 
         spacing = row_spacing_of(map_seq.meta) or DEFAULT_ROW_SPACING
         prop = VerifiedProposer(
@@ -230,7 +264,7 @@ def checkpoint_proposer(
             map_seq.poses,
             map_seq.scan,
             query_seq.scan,
-            aliasing=AliasingSettings(sequence_length=0, row_spacing=spacing),
+            aliasing=proposal_aliasing(cfg, spacing),
         )
     info = {
         "checkpoint": str(checkpoint),
@@ -272,6 +306,10 @@ def run_experiment(
         odom = simulated_odometry(reference, cfg, np.random.default_rng([cfg.seed, 11]))
     t_odom = time.perf_counter() - t0
     points = scan_points_2d(query_seq, cfg, np.random.default_rng([cfg.seed, 13]), progress=progress)
+    from orchnet.localize.proposals import VerifiedProposer
+
+    if isinstance(proposer, VerifiedProposer) and proposer.aliasing.odometry:
+        proposer.set_odometry(odom)
     runs = compare(grid, points, odom, reference, query_seq.timestamps, cfg, proposer, proposer_name, progress)
     odom_world = anchor_se2(odom, reference[0])
     summary = {
@@ -291,8 +329,7 @@ def run_experiment(
     }
     for key, run in runs.items():
         summary[key] = run.metrics
-    from orchnet.localize.proposals import VerifiedProposer
-
     if isinstance(proposer, VerifiedProposer):
         summary["verification"] = {"registrations": proposer.registrations, "accepted": proposer.accepted}
+        summary["proposal_rejections"] = proposal_rejections(proposer, runs[f"amcl_{proposer_name}"].gate)
     return {"grid": grid, "reference": reference, "odometry": odom_world, "runs": runs, "summary": summary}

@@ -82,6 +82,37 @@ class LocalizeConfig(Section):
     loop_verify: bool = Field(
         True, description="inject only geometrically verified candidates, at their registered pose"
     )
+    # trust rules on the verified proposals: the loop detector's uniqueness test (orchnet.loops.aliasing)
+    loop_unique: bool = Field(
+        True,
+        description="a verified proposal must beat its lane-shifted registrations (row spacing from the "
+        "map run's meta.yaml) and the other top-N candidates that put the query elsewhere by loop_unique_margin",
+    )
+    loop_unique_margin: float = Field(0.05, ge=0, le=1, description="fitness margin of the uniqueness test")
+    loop_lane_shifts: list[int] = Field(
+        [1, 2], description="lane-shifted seeds of the uniqueness test, in row spacings (each >= 1)"
+    )
+    loop_odometry_check: bool = Field(
+        False,
+        description="the loop detector's odometry consistency vote: a proposal must agree, through the "
+        "odometry, with at least as many of the recent proposals as it disagrees with",
+    )
+    # belief gate: once converged, a far proposal needs consistent evidence before it is injected
+    loop_gate: bool = Field(True, description="hold far proposals back from a converged filter (docs/localize.md)")
+    loop_gate_m: float = Field(2.0, gt=0, description="metres: a proposal farther than this from the estimate is 'far'")
+    loop_gate_mass: float = Field(
+        0.5, gt=0, le=1, description="converged = this share of the weight lies within loop_gate_m of the estimate"
+    )
+    loop_gate_k: int = Field(3, ge=1, description="consecutive agreeing proposals a far one needs")
+    loop_gate_agree_m: float = Field(
+        1.0, gt=0, description="metres: two proposals agree when the odometry carries one to within this of the other"
+    )
+    loop_gate_agree_drift: float = Field(
+        0.05, ge=0, description="... plus this share of the odometry path between them"
+    )
+    loop_gate_expire_m: float = Field(
+        10.0, gt=0, description="metres of odometry path after which an unextended track of far proposals is dropped"
+    )
     # --- simulated odometry (tests and quick checks) ---
     sim_odom_trans_noise: float = Field(0.02, ge=0, description="std of the relative translation error per step")
     sim_odom_rot_noise: float = Field(0.005, ge=0, description="radians std per step")
@@ -120,6 +151,8 @@ class LocalizeConfig(Section):
     def _check(self) -> LocalizeConfig:
         if self.min_particles > self.max_particles:
             raise ValueError(f"min_particles ({self.min_particles}) > max_particles ({self.max_particles})")
+        if any(isinstance(k, bool) or k < 1 for k in self.loop_lane_shifts):
+            raise ValueError(f"loop_lane_shifts {self.loop_lane_shifts}: expected whole row spacings >= 1")
         if self.band_z_min >= self.band_z_max:
             raise ValueError(f"band_z_min ({self.band_z_min}) must be below band_z_max ({self.band_z_max})")
         return self

@@ -1,0 +1,168 @@
+"""Trusted loop proposals for AMCL: the belief gate, the jump and after-convergence metrics, the
+detector's aliasing settings from the localize section, and their validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from orchnet.errors import ConfigError
+from orchnet.localize.gate import BeliefGate
+from orchnet.localize.metrics import estimate_jumps, jump_metrics, summarize
+from orchnet.localize.odometry import compose_se2
+from orchnet.localize.run import compare, proposal_aliasing, scan_points_2d
+from orchnet.settings.localize import LocalizeConfig
+from test_localize import _odometry, world  # noqa: F401  (module fixture reused)
+
+
+def _gate(k: int = 3) -> BeliefGate:
+    return BeliefGate(near_m=2.0, k=k, agree_m=0.5, agree_drift=0.0, expire_m=10.0)
+
+
+def test_gate_injects_near_and_holds_a_single_far_proposal():
+    g = _gate()
+    est, odom = np.zeros(3), np.zeros(3)
+    d = g.decide(np.array([[1.0, 0.5, 0.0], [0.0, 3.5, 0.0]]), est, True, odom, 0.0)
+    assert d.keep.tolist() == [True, False] and d.reasons == ["near", "held"]
+    # not converged: every proposal goes in, as without the gate
+    d = g.decide(np.array([[0.0, 3.5, 0.0]]), est, False, odom, 0.0)
+    assert d.keep.tolist() == [True] and d.reasons == ["unconverged"]
+    assert g.counts == {"near": 1, "unconverged": 1, "track": 0, "held": 1}
+
+
+def test_gate_takes_a_far_place_after_k_proposals_that_agree_through_the_odometry():
+    g = _gate(k=3)
+    est = np.array([0.0, 0.0, 0.0])  # the (kidnapped) belief stays here
+    true0 = np.array([20.0, 5.0, np.pi / 2])  # the robot, facing +y in the map
+    kept = []
+    for step in range(4):
+        odom = np.array([3.0 + 0.4 * step, -1.0, 0.0])  # drives 0.4 m a step along its own x axis
+        pose = compose_se2(true0, np.array([0.4 * step, 0.0, 0.0]))  # the same motion seen in the map
+        kept.append(bool(g.decide(pose[None], est, True, odom, 0.4 * step).keep[0]))
+    assert kept == [False, False, True, True]
+    assert g.counts["held"] == 2 and g.counts["track"] == 2
+
+
+def test_gate_track_breaks_on_a_disagreeing_proposal_and_on_expiry():
+    g = _gate(k=3)
+    est = np.zeros(3)
+    far = np.array([20.0, 0.0, 0.0])
+    odom = np.zeros(3)  # standing still: agreeing proposals repeat the same pose
+    assert not g.decide(far[None], est, True, odom, 0.0).keep[0]
+    assert not g.decide(far[None], est, True, odom, 0.0).keep[0]
+    # a step whose proposal lies elsewhere (a lane over) ends the track: consecutive evidence only
+    assert not g.decide((far + [0.0, 3.5, 0.0])[None], est, True, odom, 0.0).keep[0]
+    assert not g.decide(far[None], est, True, odom, 0.0).keep[0]
+    assert not g.decide(far[None], est, True, odom, 0.0).keep[0]
+    assert g.decide(far[None], est, True, odom, 0.0).keep[0]
+    # steps without proposals do not break a track, but expire_m metres of path without one do
+    assert g.decide(np.zeros((0, 3)), est, True, odom, 5.0).keep.size == 0
+    assert g.decide(far[None], est, True, odom, 5.0).keep[0]
+    assert not g.decide(far[None], est, True, odom, 16.0).keep[0]
+
+
+def test_jumps_beyond_the_odometry_by_hand():
+    # the odometry drives 1 m a frame along x; the estimate follows, then jumps 3.5 m sideways at frame 3
+    odom = np.column_stack([np.arange(6.0), np.zeros(6), np.zeros(6)])
+    est = odom + np.array([10.0, 0.0, 0.0])
+    est[3:, 1] += 3.5
+    j = estimate_jumps(est, odom)
+    np.testing.assert_allclose(j, [0, 0, 0, 3.5, 0, 0], atol=1e-12)
+    # a turned odometry frame: the increments are applied in the estimate's frame
+    theta = 0.7
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    odom2 = np.column_stack([odom[:, :2] @ rot.T, np.full(6, theta)])
+    np.testing.assert_allclose(estimate_jumps(est, odom2), j, atol=1e-9)
+    errors = np.array([5.0, 0.1, 0.1, 3.5, 3.5, 0.1])
+    m = jump_metrics(est, odom, errors, converged=1, threshold=2.0)
+    assert m["max_jump_m"] == pytest.approx(3.5) and m["max_jump_frame"] == 3
+    # the kidnapping frame is the experiment's own jump: never counted
+    assert jump_metrics(est, odom, errors, converged=1, threshold=2.0, kidnap_at=3)["max_jump_any_m"] == 0.0
+    # a jump from a wrong estimate (a recovery) counts in max_jump_any_m only
+    errors2 = np.array([5.0, 0.1, 3.0, 0.1, 0.1, 0.1])
+    m2 = jump_metrics(est, odom, errors2, converged=1, threshold=2.0)
+    assert m2["max_jump_any_m"] == pytest.approx(3.5) and m2["max_jump_m"] == pytest.approx(0.0)
+    assert jump_metrics(est, odom, errors, converged=None, threshold=2.0)["max_jump_m"] is None
+
+
+def test_localized_share_after_convergence_by_hand(world):  # noqa: F811
+    ref = np.column_stack([np.arange(10.0), np.zeros(10), np.zeros(10)])
+    est = ref.copy()
+    est[:3, 1] += 9.0  # lost for 3 frames, converged from frame 3 (2 frames needed)
+    est[7, 1] += 3.0  # off once afterwards
+    m = summarize(est, ref, np.arange(10) * 0.1, world["grid"], 2.0, 2, 1.0, odometry=ref)
+    assert m["converged_frame"] == 3
+    assert m["localized_share"] == pytest.approx(6 / 10)
+    assert m["localized_share_after_convergence"] == pytest.approx(6 / 7)
+    assert m["max_jump_m"] == pytest.approx(3.0) and m["max_jump_frame"] == 7
+
+
+class _WrongLaneBurst:
+    """The true pose at each call, except a burst of queries that propose only a pose one lane (4 m) over."""
+
+    def __init__(self, reference, burst=(60, 61, 62, 63)):
+        self.reference, self.burst, self.calls = reference, set(burst), 0
+
+    def propose(self, query):
+        self.calls += 1
+        pose = self.reference[int(query)].copy()
+        if int(query) in self.burst:
+            pose[1] += 4.0
+        return pose[None], np.array([1.0])
+
+
+def test_gate_keeps_a_converged_filter_off_a_wrong_lane_burst(world):  # noqa: F811
+    seq, grid, path = world["seq"], world["grid"], world["path"]
+    # every resampled particle comes from the proposals: an injected wrong lane is the whole belief
+    cfg = world["cfg"].model_copy(update={"init": "known", "loop_ratio": 1.0, "loop_gate_k": 5})
+    pts = scan_points_2d(seq, cfg, np.random.default_rng(0))
+    odom = _odometry(world)
+    runs = compare(grid, pts, odom, path, seq.timestamps, cfg, _WrongLaneBurst(path), "burst")
+    m = runs["amcl_burst"].metrics
+    assert m["gate"]["held"] >= 1 and m["gate"]["track"] == 0 and m["gate"]["near"] > 100
+    assert m["localized_share_after_convergence"] == 1.0 and m["max_jump_m"] < 2.0
+    # without the gate the burst is injected and the estimate jumps the 4 m to the other lane
+    off = cfg.model_copy(update={"loop_gate": False})
+    m_off = compare(grid, pts, odom, path, seq.timestamps, off, _WrongLaneBurst(path), "burst")["amcl_burst"].metrics
+    assert "gate" not in m_off and m_off["max_jump_m"] > 3.0
+
+
+def test_proposal_aliasing_follows_the_localize_settings():
+    s = proposal_aliasing(LocalizeConfig(), 4.2)
+    assert s.enabled and s.row_spacing == 4.2 and s.lane_shifts == (1, 2) and s.margin == 0.05
+    assert s.sequence_length == 0 and not s.odometry
+    s = proposal_aliasing(LocalizeConfig(loop_unique=False, loop_odometry_check=True, loop_lane_shifts=[1]), 3.5)
+    assert s.enabled and s.lane_shifts == () and s.margin == 0.0 and s.odometry
+    assert not proposal_aliasing(LocalizeConfig(loop_unique=False), 3.5).enabled
+
+
+@pytest.mark.parametrize(
+    "key, value, needle",
+    [
+        ("loop_gate_k", 0, "loop_gate_k"),
+        ("loop_gate_mass", 1.5, "loop_gate_mass"),
+        ("loop_gate_m", -1.0, "loop_gate_m"),
+        ("loop_lane_shifts", [0, 2], "loop_lane_shifts"),
+        ("loop_unique_margin", 2.0, "loop_unique_margin"),
+    ],
+)
+def test_bad_trust_settings_are_one_line_config_errors(tmp_path, key, value, needle):
+    from orchnet.config import load_config
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(f"localize:\n  {key}: {value}\n")
+    with pytest.raises(ConfigError, match=needle) as info:
+        load_config("quick", path)
+    assert "\n" not in str(info.value)
+
+
+def test_cli_refuses_a_bad_gate_setting(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("localize:\n  loop_gate_k: 0\n")
+    code, _, stderr = run_cli(
+        ["localize", "--map-run", str(tmp_path), "--query-run", str(tmp_path), "--checkpoint", str(path)]
+        + ["--config", str(path), "--out", str(tmp_path / "o")]
+    )
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and "loop_gate_k" in lines[0]
