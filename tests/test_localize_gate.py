@@ -166,3 +166,23 @@ def test_cli_refuses_a_bad_gate_setting(tmp_path):
     )
     lines = [ln for ln in stderr.splitlines() if ln.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and "loop_gate_k" in lines[0]
+
+
+def test_amcl_draws_the_track_share_once_a_far_track_completes(world):  # noqa: F811
+    from orchnet.localize.amcl import Amcl
+
+    class Far:
+        def propose(self, query):
+            return np.array([[20.0, 6.0, 0.0]]), np.array([1.0])
+
+    cfg = world["cfg"].model_copy(update={"loop_gate_k": 3, "loop_gate_track_ratio": 0.5})
+    amcl = Amcl(world["grid"], cfg, np.random.default_rng(0), Far())
+    amcl.init_pose(np.array([5.0, 2.0, 0.0]), 0.1, 0.01)
+    amcl.step(np.zeros(3), np.zeros((0, 2)))  # first frame: the estimate is computed, the belief is tight
+    assert amcl.converged
+    got = [len(amcl.loop_particles(10, 0, n_track=40)) for _ in range(4)]
+    assert got == [0, 0, 40, 40]
+    assert amcl.gate.counts["held"] == 2 and amcl.gate.counts["track"] == 2
+    # a filter that is not converged takes the proposal at once, at the ordinary share
+    amcl.converged_mass = 0.0
+    assert len(amcl.loop_particles(10, 0, n_track=40)) == 10

@@ -302,14 +302,20 @@ class Amcl:
             self.w_slow = w_avg if self.w_slow == 0 else self.w_slow + cfg.recovery_alpha_slow * (w_avg - self.w_slow)
             self.w_fast = w_avg if self.w_fast == 0 else self.w_fast + cfg.recovery_alpha_fast * (w_avg - self.w_fast)
 
-    def loop_particles(self, n: int, query) -> np.ndarray:
-        """(n, 3) particles around the proposer's candidates for `query`, stratified over their scores."""
+    def loop_particles(self, n: int, query, n_track: int | None = None) -> np.ndarray:
+        """(n, 3) particles around the proposer's candidates for `query`, stratified over their scores.
+
+        With the belief gate, only the proposals it lets through are drawn; when one of them
+        completed a track of agreeing far proposals, `n_track` particles are drawn instead of n.
+        """
         poses, scores = self.proposer.propose(query)  # type: ignore[union-attr]
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
         scores = np.asarray(scores, dtype=np.float64).reshape(-1)
         if self.gate is not None and len(poses) and self._odom_now is not None:
-            keep = self.gate.decide(poses, self._estimate, self.converged, self._odom_now, self._path).keep
-            poses, scores = poses[keep], scores[keep]
+            d = self.gate.decide(poses, self._estimate, self.converged, self._odom_now, self._path)
+            poses, scores = poses[d.keep], scores[d.keep]
+            if n_track is not None and "track" in d.reasons:
+                n = n_track
         if n == 0 or len(poses) == 0 or not np.isfinite(scores).all() or scores.sum() <= 0:
             return np.zeros((0, 3))
         idx = low_variance_indices(scores / scores.sum(), n, self.rng)
@@ -345,7 +351,8 @@ class Amcl:
         n_loop = 0
         loop = np.zeros((0, 3))
         if self.proposer is not None and query is not None and cfg.loop_ratio > 0:
-            loop = self.loop_particles(int(round(cfg.loop_ratio * n)), query)
+            n_track = int(round(cfg.loop_gate_track_ratio * n)) if cfg.loop_gate_track_ratio is not None else None
+            loop = self.loop_particles(int(round(cfg.loop_ratio * n)), query, n_track)
             n_loop = len(loop)
         n_keep = max(n - n_loop - n_rand, 0)
         parts = [drawn[:n_keep], loop]

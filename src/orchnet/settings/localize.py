@@ -110,6 +110,13 @@ class LocalizeConfig(Section):
     loop_gate_agree_drift: float = Field(
         0.05, ge=0, description="... plus this share of the odometry path between them"
     )
+    loop_gate_track_ratio: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="share of resampled particles drawn from a far proposal that completed a track "
+        "(None: loop_ratio, as any proposal)",
+    )
     loop_gate_expire_m: float = Field(
         10.0, gt=0, description="metres of odometry path after which an unextended track of far proposals is dropped"
     )
