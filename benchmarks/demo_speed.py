@@ -10,7 +10,11 @@ caster) and prints each step's wall and CPU seconds from its metrics.json, the t
 model. Speeds are ratios measured in this run; other jobs on the machine inflate wall times, not
 CPU times.
 
-Usage: python benchmarks/demo_speed.py [--preset quick] [--seed 0] [--no-demo] [--no-full] [--warm-numba] [--keep DIR]
+With --demo-only only (3) runs. To measure another version of the code in the same way (e.g. the
+previous commit, unpacked with `git archive`), run this script with PYTHONPATH=<its src folder>.
+
+Usage: python benchmarks/demo_speed.py [--preset quick] [--seed 0] [--no-demo] [--no-full] [--demo-only]
+       [--warm-numba] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -97,6 +101,7 @@ def whole_demo(preset: str, seed: int, root: Path, fresh_numba: bool) -> None:
     if proc.returncode != 0:
         sys.exit(f"failed ({proc.returncode}): {' '.join(cmd)}\n{proc.stderr[-2000:]}")
     cpu = (t1.children_user - t0.children_user) + (t1.children_system - t0.children_system)
+    print("  " + proc.stdout.strip().replace("\n", "\n  "))  # its step lines and tables
     metrics = json.loads((root / "runs" / "latest" / "metrics.json").read_text())
     settings = metrics.get("settings", metrics)
     print(f"  steps (wall s): {json.dumps(settings.get('seconds'))}")
@@ -110,6 +115,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-demo", action="store_true", help="only compare the two simulations")
     ap.add_argument("--no-full", action="store_true", help="skip the full-rate simulation (no ratio)")
+    ap.add_argument("--demo-only", action="store_true", help="skip both simulations: only the whole demo")
     ap.add_argument(
         "--warm-numba",
         action="store_true",
@@ -122,10 +128,14 @@ def main() -> None:
         ap.error(f"--keep {args.keep}: exists (pass a new folder)")
     root = Path(tempfile.mkdtemp(prefix="demo_speed-")) if args.keep is None else args.keep
     root.mkdir(parents=True, exist_ok=True)
+    import orchnet
+
     print(f"orchnet demo speed, preset {args.preset}, seed {args.seed}, {cpu_model()}, {os.cpu_count()} cores")
+    print(f"code: {Path(orchnet.__file__).parent}")
     try:
-        print("simulation (both seasons):")
-        simulation_both_ways(args.preset, args.seed, root / "sim", not args.no_full)
+        if not args.demo_only:
+            print("simulation (both seasons):")
+            simulation_both_ways(args.preset, args.seed, root / "sim", not args.no_full)
         if not args.no_demo:
             what = "installed numba cache" if args.warm_numba else "fresh numba cache"
             print(f"orchnet demo from nothing (fresh --runs folder, {what}):")

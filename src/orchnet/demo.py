@@ -5,9 +5,19 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import signal
+import threading
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from orchnet.errors import OutputError
+
+if TYPE_CHECKING:
+    from orchnet.evaluation.result import MethodResult
 
 
 def cpu_seconds() -> float:
@@ -41,31 +51,129 @@ def _took(wall: float, cpu: float) -> str:
     return f"{wall:.1f} s (CPU {cpu:.1f} s)"
 
 
-def _simulate_summer(preset: str, seed: int, cache: Path, cfg, threads: int, inputs: Path) -> tuple[Path, float, float]:
-    """Worker process: the summer place frames and their model inputs (the cross-season evaluation's
-    input cache in `inputs`, the same one it would build itself) -> (summer folder, wall s, CPU s)."""
-    import numba
+def _side_work(
+    conn, preset: str, seed: int, cache: Path, cfg, inputs: Path, autumn: Path, summer: bool, scancontext: bool
+) -> None:
+    """The side process: the work the training does not wait for, sent over `conn` as it is done.
 
-    from orchnet.data import load_sequence
-    from orchnet.train.data import build_cache
-    from orchnet.train.experiments import simulated_orchard
-
-    # the training holds the cores meanwhile; the bytes do not depend on the thread count
-    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    First ("summer", (folder, (wall s, CPU s) or None)): with `summer`, summer's place frames simulated
+    and their model inputs built (the cross-season evaluation's input cache in `inputs`, the same one
+    it would build itself). Then ("scancontext", [(radius, MethodResult, wall s, CPU s), ...]): with
+    `scancontext`, Scan Context at both radii on the demo's test anchors (`demo_test_anchors`: the split the
+    training draws). ("error", exception) instead of either when it fails.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle; it terminates us
     # Lowest CPU priority: the training's two torch threads wait for each other at every parallel region, so a
-    # simulation thread taking one of their cores slowed every step ~2x; niced, it runs in the cycles the training
-    # leaves idle (its serial parts, and after it ends). The training keeps its thread count, so its numbers stay.
+    # thread of ours taking one of their cores slowed every step ~2x; niced, we run in the cycles the training
+    # leaves idle (its serial parts, and all of them once it ends). The bytes do not depend on the scheduling.
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICE)
-    w, c = time.perf_counter(), time.process_time()
-    path = simulated_orchard(preset, seed, cache, cfg, progress=False, place_only=True, season="summer")["summer"]
-    build_cache(load_sequence(path), cfg.model, inputs, progress=False)
-    return path, time.perf_counter() - w, time.process_time() - c
+    try:
+        from orchnet.data import load_sequence
+        from orchnet.train.data import build_cache
+        from orchnet.train.experiments import run_scancontext, scancontext_radii, simulated_orchard
+
+        path, took = Path(autumn).parent / "summer", None
+        if summer:
+            w, c = time.perf_counter(), time.process_time()
+            path = simulated_orchard(preset, seed, cache, cfg, progress=False, place_only=True, season="summer")
+            path = path["summer"]
+            build_cache(load_sequence(path), cfg.model, inputs, progress=False)
+            took = (time.perf_counter() - w, time.process_time() - c)
+        conn.send(("summer", (path, took)))
+        done = []
+        if scancontext:
+            anchors = demo_test_anchors(cfg, autumn)
+            for radius in scancontext_radii(cfg):
+                w, c = time.perf_counter(), time.process_time()
+                res = run_scancontext(cfg, autumn, path, anchors, progress=False, radius=radius)
+                done.append((radius, res, time.perf_counter() - w, time.process_time() - c))
+        conn.send(("scancontext", done))
+    except Exception as exc:  # noqa: BLE001 - handed to the main process, which raises it there
+        try:
+            conn.send(("error", exc))
+        except Exception:  # noqa: BLE001 - an exception that does not pickle: its text then
+            conn.send(("error", OutputError(f"demo: side process: {type(exc).__name__}: {exc}")))
+    finally:
+        conn.close()
 
 
-#: numba threads of the summer simulation beside the training (which keeps its own torch threads)
-SUMMER_THREADS = 1
-#: the summer worker's niceness (os.nice increment): it yields the cores to the training
+def demo_test_anchors(cfg, autumn: Path) -> np.ndarray:
+    """The same-season test anchors the demo's training will hold out of `autumn` (train.split_anchors)."""
+    from orchnet.data import load_sequence
+    from orchnet.groundtruth import ground_truth_for, require_anchors
+    from orchnet.train.data import split_anchors
+
+    tc = cfg.train.model_copy(update={"split": "same-season"})  # as run_method trains it
+    gt = require_anchors(ground_truth_for(load_sequence(autumn), cfg.gt), autumn, "the demo's gt settings")
+    return split_anchors(gt, tc).test
+
+
+class SideProcess:
+    """`_side_work` in a spawned process ("spawn": no fork of a process that runs torch or OpenMP threads)."""
+
+    def __init__(self, *args) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(target=_side_work, args=(child, *args), name="orchnet-demo-side", daemon=True)
+        # Started with Ctrl-C ignored, which a spawned interpreter keeps: a Ctrl-C while it imports would
+        # otherwise print its traceback; the main process handles Ctrl-C and terminates it.
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            self._proc.start()
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
+        child.close()
+        self._summer: tuple[Path, tuple[float, float] | None] | None = None
+        self._sc: list[tuple[float, MethodResult, float, float]] | None = None
+        self._finished = False  # its last message is in: it is only exiting
+
+    def _next(self, kind: str):
+        try:
+            got, value = self._conn.recv()
+        except EOFError:
+            self._proc.join()
+            raise OutputError(
+                f"demo: the side process (summer simulation, Scan Context) died (exit code {self._proc.exitcode})"
+            ) from None
+        if got == "error":
+            self._finished = True
+            raise value
+        assert got == kind, (got, kind)
+        return value
+
+    def summer(self) -> tuple[Path, tuple[float, float] | None]:
+        """Wait for summer: its folder and (wall s, CPU s) of its simulation and inputs (None: it was cached)."""
+        if self._summer is None:
+            self._summer = self._next("summer")
+        return self._summer
+
+    def scancontext(self) -> list[tuple[float, MethodResult, float, float]]:
+        """Wait for Scan Context: (radius, result, wall s, CPU s) of each radius (none without scancontext)."""
+        self.summer()
+        if self._sc is None:
+            self._sc = self._next("scancontext")
+            self._finished = True
+        return self._sc
+
+    def stop(self) -> None:
+        """Terminate the side process if it still works (an interrupted demo) and reap it; idempotent."""
+        if self._finished:
+            self._proc.join(10.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(5.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+        self._proc.join()
+        self._conn.close()
+
+
+#: the side process's niceness (os.nice increment): it yields the cores to the training
 WORKER_NICE = 19
 
 
@@ -81,8 +189,10 @@ def _link_latest(runs: Path, target: Path) -> None:
 #: The demo's model and step budget on top of the preset (so `make demo` fits in 15 minutes on a 2-core CPU):
 #: the shipped CPU-sized config, the same one `orchnet bench --config bench-cpu` uses.
 DEMO_CONFIG = {"quick": "bench-cpu", "tiny": None}
-#: ... with the demo's fixed 300-step budget (the bench's convergence rule may train up to 600 steps)
-DEMO_TRAIN = {"quick": {"train.max_steps": 300}, "tiny": {}}
+#: ... with the demo's fixed 300-step budget (the bench's convergence rule may train up to 600 steps), validated
+#: once, at the end (best.pt is the final model): each validation describes every autumn frame, and the six
+#: passes of validating every epoch cost the demo ~35 s of its 2 cores (benchmarks/demo_speed.py)
+DEMO_TRAIN = {"quick": {"train.max_steps": 300, "train.val_every": 0}, "tiny": {}}
 
 
 def run_demo(
@@ -116,29 +226,28 @@ def run_demo(
     say = console.print if console is not None else (lambda *a, **k: None)
     say(f"[bold]1/4 simulating the '{preset}' orchard (place frames; reused when cached)[/bold]")
     # The demo trains and evaluates on the place frames only: the odometry sweeps between them are not
-    # cast. Training needs autumn only, so summer is simulated in a worker process beside the training.
+    # cast. Training needs autumn only, so summer and Scan Context run in a side process beside the training.
     cache = runs / ".cache" / "sim"
+    inputs = runs / ".cache" / "inputs"
     seasons = simulated_orchard(preset, seed, cache, cfg, progress=progress, place_only=True, season="autumn")
-    summer_job = pool = None
-    if not (seasons["summer"] / "meta.yaml").is_file():
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-        summer_job = pool.submit(_simulate_summer, preset, seed, cache, cfg, SUMMER_THREADS, runs / ".cache" / "inputs")
+    need_summer = not (seasons["summer"] / "meta.yaml").is_file()
+    side = None
+    if need_summer or scancontext:
+        side = SideProcess(preset, seed, cache, cfg, inputs, seasons["autumn"], need_summer, scancontext)
+    beside = [w for w, on in (("summer", need_summer), ("Scan Context", scancontext)) if on]
     say(
-        f"    simulation (autumn{'' if summer_job else ' + summer'}) {_took(*clock.lap('simulation'))}"
-        + ("; summer goes on in a worker process beside the training" if summer_job else "")
+        f"    simulation (autumn{'' if need_summer else ' + summer'}) {_took(*clock.lap('simulation'))}"
+        + (f"; {' and '.join(beside)} go on in a side process beside the training" if beside else "")
     )
     try:
-        return _after_autumn(cfg, preset, seed, runs, seasons, summer_job, clock, say, scancontext, progress)
+        return _after_autumn(cfg, preset, seed, runs, seasons, side, clock, say, scancontext, progress)
     finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+        if side is not None:
+            side.stop()
 
 
-def _after_autumn(cfg, preset, seed, runs, seasons, summer_job, clock, say, scancontext, progress) -> Path:
-    """Train on autumn, wait for summer, evaluate both experiments and Scan Context, write the report."""
+def _after_autumn(cfg, preset, seed, runs, seasons, side, clock, say, scancontext, progress) -> Path:
+    """Train on autumn, evaluate both experiments, collect summer and Scan Context from the side, write the report."""
     from rich.markup import escape  # paths are shown as typed, never read as markup
 
     from orchnet.config import save_config
@@ -166,10 +275,11 @@ def _after_autumn(cfg, preset, seed, runs, seasons, summer_job, clock, say, scan
         f"    training {r.train_seconds:.1f} s, same-season evaluation {r.eval_seconds:.1f} s (CPU {cpu_learned:.1f} s)"
     )
     summer_sim = None
-    if summer_job is not None:
-        seasons = {**seasons, "summer": summer_job.result()[0]}
-        summer_sim = summer_job.result()[1:]
-        waited, _ = clock.lap("waiting for summer")
+    if side is not None:
+        path, summer_sim = side.summer()
+        seasons = {**seasons, "summer": path}
+    waited, _ = clock.lap("waiting for summer")
+    if summer_sim is not None:
         say(f"    summer simulation + model inputs (beside the training) {_took(*summer_sim)}; waited {waited:.1f} s")
     t0 = time.perf_counter()
     model, mcfg = load_model(out / "train" / "best.pt")
@@ -184,24 +294,32 @@ def _after_autumn(cfg, preset, seed, runs, seasons, summer_job, clock, say, scan
     r.eval_seconds += time.perf_counter() - t0
     results = [r]
     say(f"    cross-season evaluation {_took(*clock.lap('cross-season evaluation'))}")
-    sc_wall = sc_cpu = 0.0
+    sc_wall = sc_cpu = side_sc_cpu = 0.0
     if scancontext:
         # Like-for-like at the learned models' crop and at Scan Context's published radius (eval.scancontext).
         radii = scancontext_radii(cfg)
         say(f"[bold]3/4 Scan Context baseline (training-free; {' and '.join(f'{x:g} m' for x in radii)})[/bold]")
-        for radius in radii:
-            results.append(
-                run_scancontext(
-                    cfg, seasons["autumn"], seasons["summer"], r.same_season.anchors, progress=progress, radius=radius
-                )
-            )
-            w, c = clock.lap(f"scancontext {radius:g} m")
-            sc_wall, sc_cpu = sc_wall + w, sc_cpu + c
-            say(f"    Scan Context {radius:g} m {_took(w, c)}")
+        # like-for-like: Scan Context scored on exactly the queries the learned model was scored on
+        done = side.scancontext() if side is not None else []
+        waited_sc, _ = clock.lap("waiting for scancontext")
+        beside = bool(done) and all(np.array_equal(x.same_season.anchors, r.same_season.anchors) for _, x, _, _ in done)
+        for radius, res, w, c in done if beside else []:
+            results.append(res)
+            sc_wall, side_sc_cpu = sc_wall + w, side_sc_cpu + c
+            say(f"    Scan Context {radius:g} m (beside the training) {_took(w, c)}")
+        if beside:
+            say(f"    waited {waited_sc:.1f} s for Scan Context")
+        if not beside:  # the side process drew other test anchors (it should not, but the tables must be right)
+            for radius in radii:
+                anchors = r.same_season.anchors
+                results.append(run_scancontext(cfg, seasons["autumn"], seasons["summer"], anchors, progress, radius))
+                w, c = clock.lap(f"scancontext {radius:g} m")
+                sc_wall, sc_cpu = sc_wall + w, sc_cpu + c
+                say(f"    Scan Context {radius:g} m {_took(w, c)}")
     say("[bold]4/4 report[/bold]")
     shutil.copyfile(out / "train" / "best.pt", out / "checkpoint.pt")
-    # the summer worker's CPU is added by hand: os.times() counts a child only once it is reaped (at the end)
-    extra_cpu = 0.0 if summer_sim is None else summer_sim[1]
+    # the side process's CPU is added by hand: os.times() counts a child only once it is reaped (at the end)
+    extra_cpu = (0.0 if summer_sim is None else summer_sim[1]) + side_sc_cpu
     total, total_cpu = clock.total()  # the report's own time is added to the console line below
     total_cpu += extra_cpu
     settings = {
@@ -212,10 +330,12 @@ def _after_autumn(cfg, preset, seed, runs, seasons, summer_job, clock, say, scan
         "seconds": {
             "simulation": round(clock.wall["simulation"], 1),
             "simulation_summer_beside_training": None if summer_sim is None else round(summer_sim[0], 1),
-            "waiting_for_summer": round(clock.wall.get("waiting for summer", 0.0), 1),
+            "waiting_for_summer": round(clock.wall["waiting for summer"], 1),
+            "waiting_for_scancontext": round(clock.wall.get("waiting for scancontext", 0.0), 1),
             "training": round(r.train_seconds, 1),
             "evaluation": round(r.eval_seconds, 1),
             "scancontext": round(sc_wall, 1),
+            "scancontext_beside_training": bool(scancontext and side_sc_cpu > 0),
             "total": round(total, 1),
         },
         "cpu_seconds": {
@@ -223,7 +343,7 @@ def _after_autumn(cfg, preset, seed, runs, seasons, summer_job, clock, say, scan
             "simulation_summer_beside_training": None if summer_sim is None else round(summer_sim[1], 1),
             "training + same-season evaluation": round(cpu_learned, 1),
             "cross-season evaluation": round(clock.cpu["cross-season evaluation"], 1),
-            "scancontext": round(sc_cpu, 1),
+            "scancontext": round(sc_cpu + side_sc_cpu, 1),
             "total": round(total_cpu, 1),
         },
     }
