@@ -186,3 +186,44 @@ def test_amcl_draws_the_track_share_once_a_far_track_completes(world):  # noqa: 
     # a filter that is not converged takes the proposal at once, at the ordinary share
     amcl.converged_mass = 0.0
     assert len(amcl.loop_particles(10, 0, n_track=40)) == 10
+
+
+def test_verified_proposer_odometry_check_refuses_a_proposal_the_recent_ones_contradict():
+    from orchnet.localize.odometry import poses_to_se2
+    from orchnet.localize.proposals import DescriptorProposer, VerifiedProposer
+    from orchnet.loops.verify import Verification
+
+    n = 30
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = np.arange(n) * 1.0
+
+    class LaneAt20:
+        """Registers every query onto its own frame, except query 20: one lane (4 m) over."""
+
+        def prepare(self, points):
+            return int(points[0, 0])
+
+        def register(self, q, m):
+            rel = np.linalg.inv(poses[m]) @ poses[q]
+            if q == 20:
+                rel = rel.copy()
+                rel[1, 3] += 4.0
+            return Verification(fitness=0.9, relative_pose=rel, accepted=True)
+
+    def make(odometry_check):
+        desc = np.eye(n, dtype=np.float32)
+        base = DescriptorProposer(desc, poses_to_se2(poses), desc, top_n=1, use_faiss=False)
+        scans = lambda i: np.full((10, 3), float(i))  # noqa: E731
+        cfg = LocalizeConfig(loop_unique=False, loop_odometry_check=odometry_check)
+        prop = VerifiedProposer(base, poses, scans, scans, verifier=LaneAt20(), aliasing=proposal_aliasing(cfg, 4.0))
+        prop.set_odometry(poses_to_se2(poses) + np.array([100.0, -50.0, 0.0]))  # any odometry frame
+        return prop
+
+    prop = make(True)
+    got = [len(prop.propose(q)[0]) for q in range(10, 22)]
+    assert got == [1] * 10 + [0, 1] and prop.rejections.get("odometry") == 1
+    off = make(False)  # the check off: the lane-over registration is proposed
+    p20 = [off.propose(q) for q in range(10, 21)][-1][0]
+    np.testing.assert_allclose(p20[0, :2], [20.0, 4.0], atol=1e-9)
+    with pytest.raises(Exception, match="odometry"):
+        prop.set_odometry(np.zeros((5, 2)))
