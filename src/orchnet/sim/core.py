@@ -19,8 +19,9 @@ from orchnet.sim.trajectory import Trajectory, make_trajectory
 GENERATOR = "orchnet-sim"
 #: Bump when a change alters the bytes simulate() writes for a given config and seed.
 GENERATOR_VERSION = 3
-#: Rays a caster thread takes at a time (dynamic scheduling): a thread held up by other work on the machine
-#: no longer leaves the others waiting at the end of a batch (~15 % faster on a shared 2-core machine).
+#: Rays a caster thread takes at a time (dynamic scheduling, one block of rays at a time): a thread held up by
+#: other work on the machine no longer leaves the others waiting at the end of a batch (~15 % faster on a
+#: shared 2-core machine). 0: static scheduling of the same blocks (the bytes are the same either way).
 RAY_CHUNK = 512
 #: The GNSS antenna mast behind the sensor (sensor frame): x, radius, lowest and highest z, metres.
 MAST = (-0.35, 0.015, -0.45, 0.30)
@@ -92,9 +93,10 @@ class ScanCaster:
         out_range = np.empty((n_s, n), dtype=np.float32)
         out_mat = np.empty((n_s, n), dtype=np.int8)
         out_int = np.empty((n_s, n), dtype=np.float32)
-        previous = numba.set_parallel_chunksize(RAY_CHUNK)  # per calling thread
+        # prange runs over blocks of rays: one block a time per thread (dynamic), or static with RAY_CHUNK 0
+        previous = numba.set_parallel_chunksize(1 if RAY_CHUNK > 0 else 0)  # per calling thread
         try:
-            self._cast(poses, ids, visits, vel, yaw_rate, out_range, out_mat, out_int)
+            self._cast(poses, ids, visits, vel, yaw_rate, out_range, out_mat, out_int, RAY_CHUNK or 512)
         finally:
             numba.set_parallel_chunksize(previous)
         if self.blocked.any():
@@ -103,7 +105,7 @@ class ScanCaster:
             out_int[:, self.blocked] = 0.0
         return out_range, out_mat, out_int
 
-    def _cast(self, poses, ids, visits, vel, yaw_rate, out_range, out_mat, out_int) -> None:
+    def _cast(self, poses, ids, visits, vel, yaw_rate, out_range, out_mat, out_int, block: int = 512) -> None:
         sc, cfg = self.scene, self.cfg
         cast_rays(
             np.ascontiguousarray(poses[:, :3, 3]),
@@ -149,6 +151,7 @@ class ScanCaster:
             out_range,
             out_mat,
             out_int,
+            int(block),
         )
 
     def records(self, rng_row: np.ndarray, int_row: np.ndarray) -> np.ndarray:

@@ -381,11 +381,13 @@ def cast_rays(
     out_range,
     out_mat,
     out_int,
+    block,
 ):
     """Cast the rays `dirs` (n, 3, sensor frame) of S scans from poses (origins (S, 3), rots (S, 3, 3)).
 
     Fills out_range (S, n) (-1: no return), out_mat (S, n) material ids and out_int (S, n) intensity.
-    Parallel over all S * n rays, so one call amortises the threads' start-up over several scans.
+    Parallel over all S * n rays in blocks of `block` rays, so one call amortises the threads' start-up
+    over several scans; the bytes depend on neither the blocks nor the threads.
 
     The poses are those at the start of each sweep; ray i fires ray_time[i] seconds later, from the
     origin moved by vel (S, 3) m/s and the heading turned by yaw_rate (S,) rad/s (motion distortion:
@@ -422,226 +424,242 @@ def cast_rays(
     m_soil = np.int64(ground_par[13])
     m_grass = np.int64(ground_par[14])
     m_litter = np.int64(ground_par[15])
-    for job in prange(n_scans * n):
-        si = job // n
-        i = job - si * n
-        ox = origins[si, 0]
-        oy = origins[si, 1]
-        oz = origins[si, 2]
-        rot = rots[si]
-        base = _mix(np.uint64(seed) * _GOLD ^ _mix(np.uint64(scan_ids[si]) + np.uint64(0x1234567)))
-        key = _mix(base + np.uint64(i) * _GOLD)
-        vkey = _mix(np.uint64(seed) * _GOLD ^ _mix(np.uint64(visit_ids[si]) + np.uint64(0x9876543)))
-        sx = dirs[i, 0]
-        sy = dirs[i, 1]
-        sz = dirs[i, 2]
-        if div_h > 0.0 or div_v > 0.0:
-            # a point of the beam's footprint (triangular profile across each axis)
-            hxy = np.sqrt(sx * sx + sy * sy)
-            a = 0.5 * div_h * (_unit(key, _SALT_BEAM) + _unit(key, _SALT_BEAM + 1) - 1.0)
-            b = 0.5 * div_v * (_unit(key, _SALT_BEAM + 2) + _unit(key, _SALT_BEAM + 3) - 1.0)
-            ex = -sy / hxy
-            ey = sx / hxy
-            sx, sy, sz = (sx + a * ex - b * sz * sx / hxy, sy + a * ey - b * sz * sy / hxy, sz + b * hxy)
-            nrm = np.sqrt(sx * sx + sy * sy + sz * sz)
-            sx /= nrm
-            sy /= nrm
-            sz /= nrm
-        dx = rot[0, 0] * sx + rot[0, 1] * sy + rot[0, 2] * sz
-        dy = rot[1, 0] * sx + rot[1, 1] * sy + rot[1, 2] * sz
-        dz = rot[2, 0] * sx + rot[2, 1] * sy + rot[2, 2] * sz
-        tr = ray_time[i]
-        if tr > 0.0:
-            ox += vel[si, 0] * tr
-            oy += vel[si, 1] * tr
-            oz += vel[si, 2] * tr
-            ang = yaw_rate[si] * tr
-            if ang != 0.0:
-                ca = np.cos(ang)
-                sa = np.sin(ang)
-                dx, dy = ca * dx - sa * dy, sa * dx + ca * dy
-        t_best = max_range
-        mat_best = 0
-        q_best = -1
-        # ground, with grass (a thin medium) or leaf litter on top
-        tg = _ground_t(ox, oy, oz, dx, dy, dz, terr, hmap, hmeta, slope_max, max_range)
-        if tg < t_best:
-            px = ox + dx * tg
-            py = oy + dy * tg
-            yr = (py - y0 - c_amp * np.sin(c_k * px + c_ph)) / spacing
-            j = np.floor(yr + 0.5)
-            in_strip = abs(yr - j) * spacing < strip_w and j >= 0 and j < n_rows and px > -0.5 and px < row_len + 0.5
-            t_best = tg
-            mat_best = m_soil
-            if in_strip:
-                if _unit(key, 3) < litter_strip:
-                    mat_best = m_litter
-            else:
-                g = grass_h * (0.4 + 1.2 * _unit(key, 4))
-                down = -dz
-                if down < 0.01:
-                    down = 0.01
-                path = g / down
-                s = -np.log(_unit(key, 5)) / grass_mu
-                if s < path:
-                    t_best = tg - path + s
-                    mat_best = m_grass
-                    if t_best < 0.0:
-                        t_best = 0.0
-                elif _unit(key, 6) < litter_else:
-                    mat_best = m_litter
-        # 2-D DDA over the object grid
-        # enter the grid (the sensor may stand outside it)
-        g0, g1 = _slab(
-            ox,
-            oy,
-            0.0,
-            dx,
-            dy,
-            0.0,
-            grid_x0 + 0.5 * nx * cell,
-            grid_y0 + 0.5 * ny * cell,
-            0.0,
-            0.5 * nx * cell,
-            0.5 * ny * cell,
-            1.0,
-        )
-        if g0 < 0.0:
-            g0 = 0.0
-        ix = np.int64(np.floor((ox + dx * g0 - grid_x0) / cell))
-        iy = np.int64(np.floor((oy + dy * g0 - grid_y0) / cell))
-        ix = min(max(ix, 0), nx - 1)
-        iy = min(max(iy, 0), ny - 1)
-        if g1 >= g0 and g0 < t_best:
-            if dx > 1e-12:
-                step_x = 1
-                tdx = cell / dx
-                tmx = ((ix + 1) * cell + grid_x0 - ox) / dx
-            elif dx < -1e-12:
-                step_x = -1
-                tdx = -cell / dx
-                tmx = (ix * cell + grid_x0 - ox) / dx
-            else:
-                step_x = 0
-                tdx = _INF
-                tmx = _INF
-            if dy > 1e-12:
-                step_y = 1
-                tdy = cell / dy
-                tmy = ((iy + 1) * cell + grid_y0 - oy) / dy
-            elif dy < -1e-12:
-                step_y = -1
-                tdy = -cell / dy
-                tmy = (iy * cell + grid_y0 - oy) / dy
-            else:
-                step_y = 0
-                tdy = _INF
-                tmy = _INF
-            t_enter = g0
-            while t_enter < t_best:
-                if dz > 0.0 and oz + dz * t_enter > z_top:
-                    break
-                t_exit = min(tmx, tmy)
-                c = iy * nx + ix
-                # a rising ray above everything in this cell cannot hit anything here
-                k_end = cell_ptr[c + 1]
-                if dz > 0.0 and oz + dz * t_enter > cell_ztop[c]:
-                    k_end = cell_ptr[c]
-                for k in range(cell_ptr[c], k_end):
-                    o = cell_obj[k]
-                    pres = obj_presence[o, 0]
-                    if pres < 1.0 and _unit(vkey, _SALT_PRESENCE + np.int64(obj_presence[o, 1])) >= pres:
-                        continue  # a movable object that is elsewhere on this visit
-                    b0, b1 = _slab(
-                        ox,
-                        oy,
-                        oz,
-                        dx,
-                        dy,
-                        dz,
-                        obj_box[o, 0],
-                        obj_box[o, 1],
-                        obj_box[o, 2],
-                        obj_box[o, 3],
-                        obj_box[o, 4],
-                        obj_box[o, 5],
-                    )
-                    if b0 < 0.0:
-                        b0 = 0.0
-                    if b1 < b0 or b0 >= t_best:
-                        continue
-                    # test each object once: in the cell where the ray enters its box
-                    if b0 < t_enter or b0 >= t_exit:
-                        continue
-                    for q in range(obj_start[o], obj_end[o]):
-                        th, mh = _prim_hit(
+    n_jobs = n_scans * n
+    n_obj = obj_box.shape[0]
+    # Blocks of `block` rays, each a thread's unit of work. done[o] == job: object o's outcome for ray
+    # `job` is settled (absent on this visit, missed, beyond the nearest hit, or tested), so a later cell
+    # that lists it again skips it without a box test (~40 % of the box tests in a sparse canopy).
+    for blk in prange((n_jobs + block - 1) // block):
+        done = np.full(n_obj, -1, dtype=np.int64)
+        for job in range(blk * block, min(n_jobs, (blk + 1) * block)):
+            si = job // n
+            i = job - si * n
+            ox = origins[si, 0]
+            oy = origins[si, 1]
+            oz = origins[si, 2]
+            rot = rots[si]
+            base = _mix(np.uint64(seed) * _GOLD ^ _mix(np.uint64(scan_ids[si]) + np.uint64(0x1234567)))
+            key = _mix(base + np.uint64(i) * _GOLD)
+            vkey = _mix(np.uint64(seed) * _GOLD ^ _mix(np.uint64(visit_ids[si]) + np.uint64(0x9876543)))
+            sx = dirs[i, 0]
+            sy = dirs[i, 1]
+            sz = dirs[i, 2]
+            if div_h > 0.0 or div_v > 0.0:
+                # a point of the beam's footprint (triangular profile across each axis)
+                hxy = np.sqrt(sx * sx + sy * sy)
+                a = 0.5 * div_h * (_unit(key, _SALT_BEAM) + _unit(key, _SALT_BEAM + 1) - 1.0)
+                b = 0.5 * div_v * (_unit(key, _SALT_BEAM + 2) + _unit(key, _SALT_BEAM + 3) - 1.0)
+                ex = -sy / hxy
+                ey = sx / hxy
+                sx, sy, sz = (sx + a * ex - b * sz * sx / hxy, sy + a * ey - b * sz * sy / hxy, sz + b * hxy)
+                nrm = np.sqrt(sx * sx + sy * sy + sz * sz)
+                sx /= nrm
+                sy /= nrm
+                sz /= nrm
+            dx = rot[0, 0] * sx + rot[0, 1] * sy + rot[0, 2] * sz
+            dy = rot[1, 0] * sx + rot[1, 1] * sy + rot[1, 2] * sz
+            dz = rot[2, 0] * sx + rot[2, 1] * sy + rot[2, 2] * sz
+            tr = ray_time[i]
+            if tr > 0.0:
+                ox += vel[si, 0] * tr
+                oy += vel[si, 1] * tr
+                oz += vel[si, 2] * tr
+                ang = yaw_rate[si] * tr
+                if ang != 0.0:
+                    ca = np.cos(ang)
+                    sa = np.sin(ang)
+                    dx, dy = ca * dx - sa * dy, sa * dx + ca * dy
+            t_best = max_range
+            mat_best = 0
+            q_best = -1
+            # ground, with grass (a thin medium) or leaf litter on top
+            tg = _ground_t(ox, oy, oz, dx, dy, dz, terr, hmap, hmeta, slope_max, max_range)
+            if tg < t_best:
+                px = ox + dx * tg
+                py = oy + dy * tg
+                yr = (py - y0 - c_amp * np.sin(c_k * px + c_ph)) / spacing
+                j = np.floor(yr + 0.5)
+                in_strip = (
+                    abs(yr - j) * spacing < strip_w and j >= 0 and j < n_rows and px > -0.5 and px < row_len + 0.5
+                )
+                t_best = tg
+                mat_best = m_soil
+                if in_strip:
+                    if _unit(key, 3) < litter_strip:
+                        mat_best = m_litter
+                else:
+                    g = grass_h * (0.4 + 1.2 * _unit(key, 4))
+                    down = -dz
+                    if down < 0.01:
+                        down = 0.01
+                    path = g / down
+                    s = -np.log(_unit(key, 5)) / grass_mu
+                    if s < path:
+                        t_best = tg - path + s
+                        mat_best = m_grass
+                        if t_best < 0.0:
+                            t_best = 0.0
+                    elif _unit(key, 6) < litter_else:
+                        mat_best = m_litter
+            # 2-D DDA over the object grid
+            # enter the grid (the sensor may stand outside it)
+            g0, g1 = _slab(
+                ox,
+                oy,
+                0.0,
+                dx,
+                dy,
+                0.0,
+                grid_x0 + 0.5 * nx * cell,
+                grid_y0 + 0.5 * ny * cell,
+                0.0,
+                0.5 * nx * cell,
+                0.5 * ny * cell,
+                1.0,
+            )
+            if g0 < 0.0:
+                g0 = 0.0
+            ix = np.int64(np.floor((ox + dx * g0 - grid_x0) / cell))
+            iy = np.int64(np.floor((oy + dy * g0 - grid_y0) / cell))
+            ix = min(max(ix, 0), nx - 1)
+            iy = min(max(iy, 0), ny - 1)
+            if g1 >= g0 and g0 < t_best:
+                if dx > 1e-12:
+                    step_x = 1
+                    tdx = cell / dx
+                    tmx = ((ix + 1) * cell + grid_x0 - ox) / dx
+                elif dx < -1e-12:
+                    step_x = -1
+                    tdx = -cell / dx
+                    tmx = (ix * cell + grid_x0 - ox) / dx
+                else:
+                    step_x = 0
+                    tdx = _INF
+                    tmx = _INF
+                if dy > 1e-12:
+                    step_y = 1
+                    tdy = cell / dy
+                    tmy = ((iy + 1) * cell + grid_y0 - oy) / dy
+                elif dy < -1e-12:
+                    step_y = -1
+                    tdy = -cell / dy
+                    tmy = (iy * cell + grid_y0 - oy) / dy
+                else:
+                    step_y = 0
+                    tdy = _INF
+                    tmy = _INF
+                t_enter = g0
+                while t_enter < t_best:
+                    if dz > 0.0 and oz + dz * t_enter > z_top:
+                        break
+                    t_exit = min(tmx, tmy)
+                    c = iy * nx + ix
+                    # a rising ray above everything in this cell cannot hit anything here
+                    k_end = cell_ptr[c + 1]
+                    if dz > 0.0 and oz + dz * t_enter > cell_ztop[c]:
+                        k_end = cell_ptr[c]
+                    for k in range(cell_ptr[c], k_end):
+                        o = cell_obj[k]
+                        if done[o] == job:
+                            continue
+                        pres = obj_presence[o, 0]
+                        if pres < 1.0 and _unit(vkey, _SALT_PRESENCE + np.int64(obj_presence[o, 1])) >= pres:
+                            done[o] = job
+                            continue  # a movable object that is elsewhere on this visit
+                        b0, b1 = _slab(
                             ox,
                             oy,
                             oz,
                             dx,
                             dy,
                             dz,
-                            prim_kind[q],
-                            prim_par[q],
-                            prim_mat[q],
-                            key,
-                            q,
-                            wood_mat,
-                            vkey,
-                            sway,
-                            djit,
+                            obj_box[o, 0],
+                            obj_box[o, 1],
+                            obj_box[o, 2],
+                            obj_box[o, 3],
+                            obj_box[o, 4],
+                            obj_box[o, 5],
                         )
-                        if th < t_best:
-                            t_best = th
-                            mat_best = mh
-                            q_best = q
-                if tmx < tmy:
-                    t_enter = tmx
-                    tmx += tdx
-                    ix += step_x
-                    if ix < 0 or ix >= nx:
-                        break
-                else:
-                    t_enter = tmy
-                    tmy += tdy
-                    iy += step_y
-                    if iy < 0 or iy >= ny:
-                        break
-        if mat_best == 0 or t_best < min_range:
-            out_range[si, i] = -1.0
-            out_mat[si, i] = 0
-            out_int[si, i] = 0.0
-            continue
-        # sensor effects: weak far returns drop out more often; Gaussian range noise; intensity
-        falloff = 1.0 / np.sqrt(1.0 + (t_best / 40.0) ** 2)
-        rho = refl[mat_best]
-        if mat_best == m_soil or mat_best == m_litter:
-            rho *= 0.35 + 0.65 * min(1.0, 4.0 * max(-dz, 0.0))  # grazing incidence on the ground
-        signal = rho * falloff
-        if det[0] > 0.5:
-            fill = 1.0  # the ground and solid boxes fill the footprint
-            if q_best >= 0:
-                kq = prim_kind[q_best]
-                if kq == PRIM_CAPSULE:
-                    fill = footprint_fill(0, prim_par[q_best, 6], 0.0, t_best, det)
-                elif kq == PRIM_ELLIPSOID or kq == PRIM_VBOX:
-                    w_el = det[6] if mat_best == wood_mat else det[5]
-                    fill = footprint_fill(1, w_el, prim_par[q_best, 7] + prim_par[q_best, 8], t_best, det)
-            p_drop = dropout + (1.0 - dropout) * (1.0 - detection_probability(rho * fill, t_best, det))
-        else:
-            p_drop = dropout + 0.5 * max(0.0, 1.0 - signal / 0.02)
-        if _unit(key, 7) < p_drop:
-            out_range[si, i] = -1.0
-            out_mat[si, i] = 0
-            out_int[si, i] = 0.0
-            continue
-        u1 = _unit(key, 8)
-        u2 = _unit(key, 9)
-        gauss = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
-        r = t_best + range_noise * gauss
-        if r < min_range:
-            r = min_range
-        out_range[si, i] = r
-        out_mat[si, i] = mat_best
-        inten = 255.0 * signal * (0.85 + 0.3 * _unit(key, 10))
-        out_int[si, i] = min(255.0, inten)
+                        if b0 < 0.0:
+                            b0 = 0.0
+                        if b1 < b0 or b0 >= t_best:
+                            done[o] = job  # t_best only shrinks: settled
+                            continue
+                        # test each object once: in the cell where the ray enters its box
+                        if b0 >= t_exit:
+                            continue  # it enters in a later cell
+                        done[o] = job
+                        if b0 < t_enter:
+                            continue
+                        for q in range(obj_start[o], obj_end[o]):
+                            th, mh = _prim_hit(
+                                ox,
+                                oy,
+                                oz,
+                                dx,
+                                dy,
+                                dz,
+                                prim_kind[q],
+                                prim_par[q],
+                                prim_mat[q],
+                                key,
+                                q,
+                                wood_mat,
+                                vkey,
+                                sway,
+                                djit,
+                            )
+                            if th < t_best:
+                                t_best = th
+                                mat_best = mh
+                                q_best = q
+                    if tmx < tmy:
+                        t_enter = tmx
+                        tmx += tdx
+                        ix += step_x
+                        if ix < 0 or ix >= nx:
+                            break
+                    else:
+                        t_enter = tmy
+                        tmy += tdy
+                        iy += step_y
+                        if iy < 0 or iy >= ny:
+                            break
+            if mat_best == 0 or t_best < min_range:
+                out_range[si, i] = -1.0
+                out_mat[si, i] = 0
+                out_int[si, i] = 0.0
+                continue
+            # sensor effects: weak far returns drop out more often; Gaussian range noise; intensity
+            falloff = 1.0 / np.sqrt(1.0 + (t_best / 40.0) ** 2)
+            rho = refl[mat_best]
+            if mat_best == m_soil or mat_best == m_litter:
+                rho *= 0.35 + 0.65 * min(1.0, 4.0 * max(-dz, 0.0))  # grazing incidence on the ground
+            signal = rho * falloff
+            if det[0] > 0.5:
+                fill = 1.0  # the ground and solid boxes fill the footprint
+                if q_best >= 0:
+                    kq = prim_kind[q_best]
+                    if kq == PRIM_CAPSULE:
+                        fill = footprint_fill(0, prim_par[q_best, 6], 0.0, t_best, det)
+                    elif kq == PRIM_ELLIPSOID or kq == PRIM_VBOX:
+                        w_el = det[6] if mat_best == wood_mat else det[5]
+                        fill = footprint_fill(1, w_el, prim_par[q_best, 7] + prim_par[q_best, 8], t_best, det)
+                p_drop = dropout + (1.0 - dropout) * (1.0 - detection_probability(rho * fill, t_best, det))
+            else:
+                p_drop = dropout + 0.5 * max(0.0, 1.0 - signal / 0.02)
+            if _unit(key, 7) < p_drop:
+                out_range[si, i] = -1.0
+                out_mat[si, i] = 0
+                out_int[si, i] = 0.0
+                continue
+            u1 = _unit(key, 8)
+            u2 = _unit(key, 9)
+            gauss = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+            r = t_best + range_noise * gauss
+            if r < min_range:
+                r = min_range
+            out_range[si, i] = r
+            out_mat[si, i] = mat_best
+            inten = 255.0 * signal * (0.85 + 0.3 * _unit(key, 10))
+            out_int[si, i] = min(255.0, inten)
