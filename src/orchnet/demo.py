@@ -52,15 +52,26 @@ def _took(wall: float, cpu: float) -> str:
 
 
 def _side_work(
-    conn, preset: str, seed: int, cache: Path, cfg, inputs: Path, autumn: Path, summer: bool, scancontext: bool
+    conn,
+    counter,
+    preset: str,
+    seed: int,
+    cache: Path,
+    cfg,
+    inputs: Path,
+    autumn: Path,
+    summer: bool,
+    scancontext: bool,
 ) -> None:
     """The side process: the work the training does not wait for, sent over `conn` as it is done.
 
     First ("summer", (folder, (wall s, CPU s) or None)): with `summer`, summer's place frames simulated
     and their model inputs built (the cross-season evaluation's input cache in `inputs`, the same one
-    it would build itself). Then ("scancontext", [(radius, MethodResult, wall s, CPU s), ...]): with
-    `scancontext`, Scan Context at both radii on the demo's test anchors (`demo_test_anchors`: the split the
-    training draws). ("error", exception) instead of either when it fails.
+    it would build itself). Then ("scancontext", [(k, MethodResult, wall s, CPU s), ...]): with
+    `scancontext`, Scan Context at the radii scancontext_radii(cfg)[k] on the demo's test anchors
+    (`demo_test_anchors`: the split the training draws), each radius taken from the shared `counter`,
+    so that the main process, done with its own work, takes those not started yet. ("error",
+    exception) instead of either when it fails.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle; it terminates us
     # Lowest CPU priority: the training's two torch threads wait for each other at every parallel region, so a
@@ -84,10 +95,11 @@ def _side_work(
         done = []
         if scancontext:
             anchors = demo_test_anchors(cfg, autumn)
-            for radius in scancontext_radii(cfg):
+            radii = scancontext_radii(cfg)
+            while (k := take(counter, len(radii))) is not None:
                 w, c = time.perf_counter(), time.process_time()
-                res = run_scancontext(cfg, autumn, path, anchors, progress=False, radius=radius)
-                done.append((radius, res, time.perf_counter() - w, time.process_time() - c))
+                res = run_scancontext(cfg, autumn, path, anchors, progress=False, radius=radii[k])
+                done.append((k, res, time.perf_counter() - w, time.process_time() - c))
         conn.send(("scancontext", done))
     except Exception as exc:  # noqa: BLE001 - handed to the main process, which raises it there
         try:
@@ -96,6 +108,16 @@ def _side_work(
             conn.send(("error", OutputError(f"demo: side process: {type(exc).__name__}: {exc}")))
     finally:
         conn.close()
+
+
+def take(counter, n: int) -> int | None:
+    """The next index 0..n-1 of a shared multiprocessing Value (each taken once, by whichever process asks first)."""
+    with counter.get_lock():
+        k = counter.value
+        if k >= n:
+            return None
+        counter.value = k + 1
+    return k
 
 
 def demo_test_anchors(cfg, autumn: Path) -> np.ndarray:
@@ -117,7 +139,10 @@ class SideProcess:
 
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_side_work, args=(child, *args), name="orchnet-demo-side", daemon=True)
+        self.counter = ctx.Value("i", 0)  # the next Scan Context radius to take (see take)
+        self._proc = ctx.Process(
+            target=_side_work, args=(child, self.counter, *args), name="orchnet-demo-side", daemon=True
+        )
         # Started with Ctrl-C ignored, which a spawned interpreter keeps: a Ctrl-C while it imports would
         # otherwise print its traceback; the main process handles Ctrl-C and terminates it.
         main = threading.current_thread() is threading.main_thread()
@@ -129,7 +154,7 @@ class SideProcess:
                 signal.signal(signal.SIGINT, previous)
         child.close()
         self._summer: tuple[Path, tuple[float, float] | None] | None = None
-        self._sc: list[tuple[float, MethodResult, float, float]] | None = None
+        self._sc: list[tuple[int, MethodResult, float, float]] | None = None
         self._finished = False  # its last message is in: it is only exiting
 
     def _next(self, kind: str):
@@ -152,8 +177,8 @@ class SideProcess:
             self._summer = self._next("summer")
         return self._summer
 
-    def scancontext(self) -> list[tuple[float, MethodResult, float, float]]:
-        """Wait for Scan Context: (radius, result, wall s, CPU s) of each radius (none without scancontext)."""
+    def scancontext(self) -> list[tuple[int, MethodResult, float, float]]:
+        """Wait for Scan Context: (k, result, wall s, CPU s) of each radius k the side process took."""
         self.summer()
         if self._sc is None:
             self._sc = self._next("scancontext")
@@ -189,10 +214,10 @@ def _link_latest(runs: Path, target: Path) -> None:
 #: The demo's model and step budget on top of the preset (so `make demo` fits in 15 minutes on a 2-core CPU):
 #: the shipped CPU-sized config, the same one `orchnet bench --config bench-cpu` uses.
 DEMO_CONFIG = {"quick": "bench-cpu", "tiny": None}
-#: ... with the demo's fixed 300-step budget (the bench's convergence rule may train up to 600 steps), validated
-#: once, at the end (best.pt is the final model): each validation describes every autumn frame, and the six
-#: passes of validating every epoch cost the demo ~35 s of its 2 cores (benchmarks/demo_speed.py)
-DEMO_TRAIN = {"quick": {"train.max_steps": 300, "train.val_every": 0}, "tiny": {}}
+#: ... with the demo's 300-step budget (the bench's convergence rule may train up to 600 steps). It keeps the
+#: bench's validation every epoch: on generator v3 its convergence rule stops the demo's training at step 180
+#: (seed 0), which costs less than fewer validation passes and all 300 steps (benchmarks/demo_speed.py).
+DEMO_TRAIN = {"quick": {"train.max_steps": 300}, "tiny": {}}
 
 
 def run_demo(
@@ -299,23 +324,28 @@ def _after_autumn(cfg, preset, seed, runs, seasons, side, clock, say, scancontex
         # Like-for-like at the learned models' crop and at Scan Context's published radius (eval.scancontext).
         radii = scancontext_radii(cfg)
         say(f"[bold]3/4 Scan Context baseline (training-free; {' and '.join(f'{x:g} m' for x in radii)})[/bold]")
-        # like-for-like: Scan Context scored on exactly the queries the learned model was scored on
-        done = side.scancontext() if side is not None else []
+        # The radii the side process has not started yet are the main process's now (its cores are free).
+        assert side is not None  # with scancontext there is always a side process
+        anchors = r.same_season.anchors
+        mine: dict[int, MethodResult] = {}
+        while (k := take(side.counter, len(radii))) is not None:
+            mine[k] = run_scancontext(cfg, seasons["autumn"], seasons["summer"], anchors, progress, radii[k])
+            w, c = clock.lap(f"scancontext {radii[k]:g} m")
+            sc_wall, sc_cpu = sc_wall + w, sc_cpu + c
+            say(f"    Scan Context {radii[k]:g} m {_took(w, c)}")
+        done = side.scancontext()
         waited_sc, _ = clock.lap("waiting for scancontext")
-        beside = bool(done) and all(np.array_equal(x.same_season.anchors, r.same_season.anchors) for _, x, _, _ in done)
-        for radius, res, w, c in done if beside else []:
-            results.append(res)
+        # like-for-like: Scan Context scored on exactly the queries the learned model was scored on
+        for k, res, w, c in done:
+            if not np.array_equal(res.same_season.anchors, r.same_season.anchors):
+                # the side process drew other test anchors (it should not, but the tables must be right)
+                res = run_scancontext(cfg, seasons["autumn"], seasons["summer"], anchors, progress, radii[k])
+            mine[k] = res
             sc_wall, side_sc_cpu = sc_wall + w, side_sc_cpu + c
-            say(f"    Scan Context {radius:g} m (beside the training) {_took(w, c)}")
-        if beside:
+            say(f"    Scan Context {radii[k]:g} m (beside the training) {_took(w, c)}")
+        if done:
             say(f"    waited {waited_sc:.1f} s for Scan Context")
-        if not beside:  # the side process drew other test anchors (it should not, but the tables must be right)
-            for radius in radii:
-                anchors = r.same_season.anchors
-                results.append(run_scancontext(cfg, seasons["autumn"], seasons["summer"], anchors, progress, radius))
-                w, c = clock.lap(f"scancontext {radius:g} m")
-                sc_wall, sc_cpu = sc_wall + w, sc_cpu + c
-                say(f"    Scan Context {radius:g} m {_took(w, c)}")
+        results += [mine[k] for k in sorted(mine)]
     say("[bold]4/4 report[/bold]")
     shutil.copyfile(out / "train" / "best.pt", out / "checkpoint.pt")
     # the side process's CPU is added by hand: os.times() counts a child only once it is reaped (at the end)
