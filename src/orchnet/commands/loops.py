@@ -182,6 +182,12 @@ def register(app: typer.Typer) -> None:
             help="With --verify: minimum fitness (default 0.8); without: maximum descriptor "
             "distance (default: accept every top-1).",
         ),
+        relative_threshold: Optional[float] = typer.Option(
+            None,
+            "--relative-threshold",
+            help="With --verify: a candidate needs min(threshold, max(0.7, R x the scan's fitness against its own "
+            "scan a metre back)) (default 0.95; 0: the fixed threshold only).",
+        ),
         top_k: int = typer.Option(5, "--top-k", help="Candidates searched (and verified) per scan."),
         index: str = typer.Option("exact", "--index", help="Index: exact, hnsw or ivf (faiss, for large maps)."),
         r_th: Optional[float] = r_th_option(),
@@ -246,6 +252,8 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--threshold {threshold}: expected a finite number")
         if verify and threshold is not None and not 0 <= threshold <= 1:
             raise ConfigError(f"--threshold {threshold}: with --verify it is a fitness in [0, 1]")
+        if relative_threshold is not None and not 0 <= relative_threshold <= 1:
+            raise ConfigError(f"--relative-threshold {relative_threshold}: expected a share in [0, 1] (0: off)")
         if max_frames is not None and max_frames < 1:
             raise ConfigError(f"--max-frames {max_frames}: expected >= 1")
         if map_db is not None and database is not None:
@@ -291,6 +299,7 @@ def register(app: typer.Typer) -> None:
                 alias_flags,
                 workers,
                 odometry,
+                relative_threshold,
             )
         if as_json:
             typer.echo(json.dumps(summary))
@@ -337,6 +346,7 @@ def _detect(
     alias_flags: Optional[dict[str, Any]] = None,
     workers: int = 0,
     odometry: str = "dataset",
+    relative_threshold: Optional[float] = None,
 ) -> dict[str, Any]:
     """The work of `orchnet detect`; returns the JSON summary."""
     import numpy as np
@@ -354,7 +364,8 @@ def _detect(
     if verify:
         from orchnet.loops.verify import Verifier
 
-        verifier = Verifier(workers=workers, **({} if threshold is None else {"threshold": threshold}))
+        given = {"threshold": threshold, "relative_threshold": relative_threshold}
+        verifier = Verifier(workers=workers, **{k: v for k, v in given.items() if v is not None})
     from orchnet.loops.aliasing import AliasingSettings, row_spacing_of
 
     seq = load_sequence(dataset, format=format)
@@ -380,6 +391,8 @@ def _detect(
         det = LoopDetector.load(map_db, checkpoint, index=index, verify=True if verify else None, top_k=top_k)
         if verify and threshold is not None and det.verifier is not None:
             det.verifier.threshold = float(threshold)
+        if verify and relative_threshold is not None and det.verifier is not None:
+            det.verifier.relative_threshold = float(relative_threshold)
         if det.verifier is not None:
             det.verifier.workers = int(workers)  # not saved with a database: a run-time choice
         verify = det.verify
@@ -437,6 +450,7 @@ def _detect(
         "out": str(out),
         "verify": verify,
         "threshold": threshold if threshold is not None else (det.verifier.threshold if verify else None),
+        "relative_threshold": det.verifier.relative_threshold if verify and det.verifier is not None else None,
         "index": index,
         "top_k": top_k,
         "odometry": odometry,

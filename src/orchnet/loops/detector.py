@@ -20,7 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -292,6 +292,12 @@ class LoopDetector:
         self.aliasing = _aliasing_settings(aliasing, self.verify)
         self._filters = {mode: AliasingFilter(self.aliasing) for mode in ADD_MODES}
         self._queries = 0  # add(mode="query") calls so far: the query's frame number
+        #: per add() mode, the latest queries' (pose or None, prepared scan): each query's own scan a little
+        #: way back, which sets its scene-relative fitness threshold (Verifier.scene_threshold)
+        self._own: dict[str, deque] = {mode: deque(maxlen=64) for mode in ADD_MODES}
+        #: the last add() call's fitness against its own earlier scan (NaN: none) and the threshold it set
+        self.last_own_fitness = math.nan
+        self.last_threshold = math.nan
         #: every candidate of the last add() call's descriptor search, accepted or not, each with its reason
         self.last_candidates: list[LoopCandidate] = []
         #: the database frames the odometry or an open sequence proposed in the last add() call
@@ -462,7 +468,10 @@ class LoopDetector:
         self.last_proposals = []
         if self.verify:
             end = self._n if query else max(0, frame - self.window)
+            self.last_own_fitness = self._own_fitness(prepared, None if pose is None else pose_m, mode)
+            self.last_threshold = self.verifier.scene_threshold(self.last_own_fitness)
             cands = self._verify(frame, prepared, d, end, None if pose is None else pose_m, self._filters[mode])
+            self._own[mode].append((None if pose is None else pose_m, prepared))
         if query:
             self._queries += 1
             return cands
@@ -492,6 +501,30 @@ class LoopDetector:
             if old < len(self._scans) and self._scans[old] is not None:
                 self._scans[old]._gicp = None
 
+    def _own_fitness(self, query: PreparedScan, pose: np.ndarray | None, mode: str) -> float:
+        """Fitness of `query` registered to its own earlier scan: the latest one at least relative_gap_m away
+        (with finite poses) or relative_lag scans back (without); NaN when there is none or the rule is off."""
+        from orchnet.loops.aliasing import register_from
+
+        v = self.verifier
+        recent = self._own[mode]
+        if v.relative_threshold <= 0 or not recent:
+            return math.nan
+        ref, seed = None, np.eye(4)
+        if pose is not None and np.isfinite(pose).all():
+            for p, scan in reversed(recent):
+                if p is None or not np.isfinite(p).all():
+                    break
+                if float(np.linalg.norm(p[:3, 3] - pose[:3, 3])) >= v.relative_gap_m:
+                    ref, seed = scan, np.linalg.inv(p) @ pose
+                    break
+        elif len(recent) >= v.relative_lag:
+            ref = recent[-v.relative_lag][1]
+        if ref is None:
+            return math.nan
+        fit, _ = register_from(v, query, ref, seed, coarse=True)
+        return float(fit)
+
     def _verify(
         self, frame: int, query: PreparedScan, d: np.ndarray, end: int, pose: np.ndarray | None, filt: Any
     ) -> list[LoopCandidate]:
@@ -511,12 +544,13 @@ class LoopDetector:
                     "(detector or database created with verify=False)"
                 )
         v = self.verifier
+        thr = self.last_threshold if math.isfinite(self.last_threshold) else v.threshold
         regs = v.register_many(query, [self._scans[c.match] for c in cands]) if cands else []
         for c, reg in zip(cands, regs):
             self._touch(c.match)
             c.fitness, c.relative_pose = reg.fitness, reg.relative_pose
             c.reason = registration_reason(
-                reg.fitness, float(np.linalg.norm(reg.relative_pose[:3, 3])), v.threshold, v.max_translation
+                reg.fitness, float(np.linalg.norm(reg.relative_pose[:3, 3])), thr, v.max_translation
             )
             c.accepted = c.reason is None
         if not self.aliasing.enabled:
@@ -536,7 +570,7 @@ class LoopDetector:
             fit, rel = register_from(v, query, self._scans[m], seed, coarse=True)
             dist = float(np.linalg.norm(self._desc[m].astype(np.float64) - d.astype(np.float64)))
             c = LoopCandidate(frame, m, dist, fit, rel)
-            c.reason = registration_reason(fit, float(np.linalg.norm(rel[:3, 3])), v.threshold, v.max_translation)
+            c.reason = registration_reason(fit, float(np.linalg.norm(rel[:3, 3])), thr, v.max_translation)
             c.accepted = c.reason is None
             return c
 

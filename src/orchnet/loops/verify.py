@@ -30,6 +30,19 @@ pairs (autumn and summer, all accepted ones included) the looser steps cut the G
 (1.6x less registration time), changed no decision and moved the fitness by at most 0.014 and an
 accepted pose by at most 0.1 m.
 
+Scene-relative acceptance (`relative_threshold` 0.95, `relative_floor` 0.7; used by the loop detector,
+which knows the stream): how high a fitness the same place can reach depends on the scene, not only on
+the match. Bare autumn trees return a sparse, changing scatter of twigs, so two scans of the same spot a
+metre apart overlap less than two scans of a leafy wall. The detector registers each query to its own
+scan `relative_gap_m` back along its path (with poses; `relative_lag` scans back without), and a
+candidate then needs min(threshold, max(relative_floor, relative_threshold x that fitness)). Measured
+on the v3 quick orchard, seed 0 (`benchmarks/true_pair_fitness.py`, every 8th anchor, each anchor's
+nearest true revisit and nearest frame of a neighbouring lane): at the fixed 0.8 only 25 % of the true
+autumn revisits pass (summer 68 %, summer on the autumn map 73 %), while the query's own scan a metre
+back reaches a median of 0.78 there; with the relative rule 75 % / 81 % / 83 % pass, and the nearest
+neighbouring-lane frames pass 0 -> 8 %, 8 -> 11 %, 28 -> 36 % (the aliasing tests are there for those).
+The settings were chosen on that seed only. `relative_threshold=0` restores the fixed threshold.
+
 Worker processes (`workers`, default 0): small_gicp holds the GIL while it aligns, so a second core
 is used through processes (orchnet.loops.workers): `register_many` (a query's candidates) and
 `refine_many` (seeds of one pair, e.g. the aliasing tests' lane shifts: aliasing.lane_alternatives)
@@ -41,6 +54,7 @@ so not in params(): a verifier built from saved params runs in-process until `wo
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -135,6 +149,10 @@ class Verifier:
         convergence_m: float = 0.01,
         workers: int = 0,
         worker_cache: int = 2048,
+        relative_threshold: float = 0.95,
+        relative_floor: float = 0.7,
+        relative_gap_m: float = 1.0,
+        relative_lag: int = 4,
     ) -> None:
         if voxel <= 0 or max_range <= 0 or inlier_radius <= 0 or coarse_voxel <= 0:
             raise ConfigError(
@@ -154,6 +172,15 @@ class Verifier:
             raise ConfigError(f"Verifier: workers={workers!r}: expected a whole number of extra processes >= 0")
         if yaw_seeds < 0:
             raise ConfigError(f"Verifier: yaw_seeds={yaw_seeds}: expected >= 0 extra seeds")
+        if not (0.0 <= relative_threshold <= 1.0 and 0.0 <= relative_floor <= 1.0):
+            raise ConfigError(
+                f"Verifier: relative_threshold={relative_threshold}, relative_floor={relative_floor}: expected "
+                "shares in [0, 1] (relative_threshold 0: off)"
+            )
+        if not (relative_gap_m > 0 and math.isfinite(relative_gap_m)):
+            raise ConfigError(f"Verifier: relative_gap_m={relative_gap_m}: expected positive metres")
+        if isinstance(relative_lag, bool) or not isinstance(relative_lag, int) or relative_lag < 1:
+            raise ConfigError(f"Verifier: relative_lag={relative_lag!r}: expected a whole number of scans >= 1")
         if registration not in ("ICP", "PLANE_ICP", "GICP"):
             raise ConfigError(f"Verifier: registration={registration!r}: expected ICP, PLANE_ICP or GICP")
         from orchnet.evaluation.scancontext import ScanContext
@@ -168,6 +195,8 @@ class Verifier:
         self.coarse_iterations, self.fine_iterations = int(coarse_iterations), int(fine_iterations)
         self.reject_below = float(reject_below)
         self.convergence_deg, self.convergence_m = float(convergence_deg), float(convergence_m)
+        self.relative_threshold, self.relative_floor = float(relative_threshold), float(relative_floor)
+        self.relative_gap_m, self.relative_lag = float(relative_gap_m), int(relative_lag)
         self.sc = ScanContext(rings=rings, sectors=sectors, max_radius=self.max_range, candidates=1)
         #: extra registration processes (0: everything in this process); not a setting of the results
         self.workers, self.worker_cache = int(workers), int(worker_cache)
@@ -197,6 +226,10 @@ class Verifier:
             "reject_below": self.reject_below,
             "convergence_deg": self.convergence_deg,
             "convergence_m": self.convergence_m,
+            "relative_threshold": self.relative_threshold,
+            "relative_floor": self.relative_floor,
+            "relative_gap_m": self.relative_gap_m,
+            "relative_lag": self.relative_lag,
         }
 
     # ---- worker processes --------------------------------------------------------------------
@@ -261,6 +294,14 @@ class Verifier:
             )
             scan._gicp = (fine, fine_tree, coarse, coarse_tree)
         return scan._gicp
+
+    def scene_threshold(self, own_fitness: float) -> float:
+        """The fitness a candidate of a query needs, given `own_fitness` (the query registered to its own scan
+        `relative_gap_m` back; NaN when unknown): min(threshold, max(relative_floor, relative_threshold x
+        own_fitness)), or `threshold` when the rule is off or own_fitness unknown (see the module docstring)."""
+        if self.relative_threshold <= 0 or not math.isfinite(own_fitness):
+            return self.threshold
+        return min(self.threshold, max(self.relative_floor, self.relative_threshold * own_fitness))
 
     # ---- per pair ---------------------------------------------------------------------------
     def seeds(self, query: PreparedScan, match: PreparedScan) -> list[float]:
