@@ -36,15 +36,23 @@ def test_side_test_anchors_are_the_ones_the_training_holds_out(tiny_orchard, tra
     assert not set(got.tolist()) & (set(split["train"]) | set(split["val"]))
 
 
-def test_side_error_is_raised_in_the_caller(tmp_path):
-    from orchnet.demo import SideProcess
+def test_side_error_is_raised_in_the_caller(tiny_orchard, tmp_path):
+    import shutil
 
-    autumn = tmp_path / "sim" / "autumn"  # no dataset there: Scan Context's load fails in the side process
-    side = SideProcess("tiny", 0, tmp_path / "sim", _demo_cfg(), tmp_path / "inputs", autumn, False, True)
+    from orchnet.demo import SideProcess, summer_cached
+    from orchnet.train.experiments import sim_cache_folder
+
+    cfg, cache = _demo_cfg(), tmp_path / "sim"
+    assert not summer_cached("tiny", 0, cfg, cache)
+    summer = sim_cache_folder("tiny", 0, cfg, cache) / "summer"
+    shutil.copytree(tiny_orchard["summer"], summer)  # cached: the side process finds it, simulates nothing
+    assert summer_cached("tiny", 0, cfg, cache)
+    side = SideProcess("tiny", 0, cache, cfg, tmp_path / "inputs", True)
     try:
-        path, took = side.summer()  # summer was not asked for: its folder beside autumn, no time
-        assert path == tmp_path / "sim" / "summer" and took is None
-        with pytest.raises(DataError, match="autumn"):
+        path, took = side.summer()
+        assert path == summer and took is None
+        side.autumn_ready(tmp_path / "nowhere" / "autumn")  # no dataset there: Scan Context's load fails
+        with pytest.raises(DataError, match="nowhere"):
             side.scancontext()
     finally:
         side.stop()
@@ -55,7 +63,7 @@ def test_side_ignores_ctrl_c_and_stop_terminates_it(tmp_path):
     from orchnet.demo import SideProcess
 
     # a summer simulation of a preset whose caster takes far longer than this test: it is still running
-    side = SideProcess("quick", 0, tmp_path / "sim", _demo_cfg("quick"), tmp_path / "in", tmp_path / "a", True, True)
+    side = SideProcess("quick", 0, tmp_path / "sim", _demo_cfg("quick"), tmp_path / "inputs", True)
     try:
         time.sleep(1.0)
         os.kill(side._proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group; the caller handles it

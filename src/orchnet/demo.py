@@ -52,23 +52,16 @@ def _took(wall: float, cpu: float) -> str:
 
 
 def _side_work(
-    conn,
-    counter,
-    preset: str,
-    seed: int,
-    cache: Path,
-    cfg,
-    inputs: Path,
-    autumn: Path,
-    summer: bool,
-    scancontext: bool,
+    conn, autumn_rx, counter, preset: str, seed: int, cache: Path, cfg, inputs: Path, scancontext: bool
 ) -> None:
     """The side process: the work the training does not wait for, sent over `conn` as it is done.
 
-    First ("summer", (folder, (wall s, CPU s) or None)): with `summer`, summer's place frames simulated
-    and their model inputs built (the cross-season evaluation's input cache in `inputs`, the same one
-    it would build itself). Then ("scancontext", [(k, MethodResult, wall s, CPU s), ...]): with
-    `scancontext`, Scan Context at the radii scancontext_radii(cfg)[k] on the demo's test anchors
+    First ("summer", (folder, (wall s, CPU s) or None)): summer's place frames simulated, unless cached
+    (None), and their model inputs built (the cross-season evaluation's input cache in `inputs`, the
+    same one it would build itself); it starts with the main process's autumn simulation. Then, once
+    the main process has sent autumn's folder over `autumn_rx`, ("scancontext", [(k, MethodResult,
+    wall s, CPU s), ...]): with `scancontext`, Scan Context at the radii scancontext_radii(cfg)[k] on the
+    demo's test anchors
     (`demo_test_anchors`: the split the training draws), each radius taken from the shared `counter`,
     so that the main process, done with its own work, takes those not started yet. ("error",
     exception) instead of either when it fails.
@@ -84,16 +77,17 @@ def _side_work(
         from orchnet.train.data import build_cache
         from orchnet.train.experiments import run_scancontext, scancontext_radii, simulated_orchard
 
-        path, took = Path(autumn).parent / "summer", None
-        if summer:
-            w, c = time.perf_counter(), time.process_time()
-            path = simulated_orchard(preset, seed, cache, cfg, progress=False, place_only=True, season="summer")
-            path = path["summer"]
+        w, c = time.perf_counter(), time.process_time()
+        cached = summer_cached(preset, seed, cfg, cache)
+        path = simulated_orchard(preset, seed, cache, cfg, progress=False, place_only=True, season="summer")["summer"]
+        took = None
+        if not cached:
             build_cache(load_sequence(path), cfg.model, inputs, progress=False)
             took = (time.perf_counter() - w, time.process_time() - c)
         conn.send(("summer", (path, took)))
         done = []
         if scancontext:
+            autumn = autumn_rx.recv()
             anchors = demo_test_anchors(cfg, autumn)
             radii = scancontext_radii(cfg)
             while (k := take(counter, len(radii))) is not None:
@@ -108,6 +102,14 @@ def _side_work(
             conn.send(("error", OutputError(f"demo: side process: {type(exc).__name__}: {exc}")))
     finally:
         conn.close()
+
+
+def summer_cached(preset: str, seed: int, cfg, cache: Path) -> bool:
+    """Whether simulated_orchard(place_only=True, season="summer") finds summer in `cache` (full-rate or place-only)."""
+    from orchnet.train.experiments import sim_cache_folder
+
+    full = sim_cache_folder(preset, seed, cfg, cache)
+    return any((f / "summer" / "meta.yaml").is_file() for f in (full, full.with_name(full.name + "-place")))
 
 
 def take(counter, n: int) -> int | None:
@@ -139,9 +141,10 @@ class SideProcess:
 
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=False)
+        autumn_rx, self._autumn_tx = ctx.Pipe(duplex=False)
         self.counter = ctx.Value("i", 0)  # the next Scan Context radius to take (see take)
         self._proc = ctx.Process(
-            target=_side_work, args=(child, self.counter, *args), name="orchnet-demo-side", daemon=True
+            target=_side_work, args=(child, autumn_rx, self.counter, *args), name="orchnet-demo-side", daemon=True
         )
         # Started with Ctrl-C ignored, which a spawned interpreter keeps: a Ctrl-C while it imports would
         # otherwise print its traceback; the main process handles Ctrl-C and terminates it.
@@ -153,9 +156,14 @@ class SideProcess:
             if main:
                 signal.signal(signal.SIGINT, previous)
         child.close()
+        autumn_rx.close()
         self._summer: tuple[Path, tuple[float, float] | None] | None = None
         self._sc: list[tuple[int, MethodResult, float, float]] | None = None
         self._finished = False  # its last message is in: it is only exiting
+
+    def autumn_ready(self, folder: Path) -> None:
+        """Tell the side process where autumn is, now that it is simulated (its Scan Context waits for it)."""
+        self._autumn_tx.send(Path(folder))
 
     def _next(self, kind: str):
         try:
@@ -196,6 +204,7 @@ class SideProcess:
                 self._proc.kill()
         self._proc.join()
         self._conn.close()
+        self._autumn_tx.close()
 
 
 #: the side process's niceness (os.nice increment): it yields the cores to the training
@@ -254,17 +263,20 @@ def run_demo(
     # cast. Training needs autumn only, so summer and Scan Context run in a side process beside the training.
     cache = runs / ".cache" / "sim"
     inputs = runs / ".cache" / "inputs"
-    seasons = simulated_orchard(preset, seed, cache, cfg, progress=progress, place_only=True, season="autumn")
-    need_summer = not (seasons["summer"] / "meta.yaml").is_file()
+    need_summer = not summer_cached(preset, seed, cfg, cache)
     side = None
     if need_summer or scancontext:
-        side = SideProcess(preset, seed, cache, cfg, inputs, seasons["autumn"], need_summer, scancontext)
-    beside = [w for w, on in (("summer", need_summer), ("Scan Context", scancontext)) if on]
-    say(
-        f"    simulation (autumn{'' if need_summer else ' + summer'}) {_took(*clock.lap('simulation'))}"
-        + (f"; {' and '.join(beside)} go on in a side process beside the training" if beside else "")
-    )
+        # started first: its own setup (layout, scene) runs beside autumn's, and it fills the cycles autumn leaves
+        side = SideProcess(preset, seed, cache, cfg, inputs, scancontext)
     try:
+        seasons = simulated_orchard(preset, seed, cache, cfg, progress=progress, place_only=True, season="autumn")
+        if side is not None:
+            side.autumn_ready(seasons["autumn"])
+        beside = [w for w, on in (("summer", need_summer), ("Scan Context", scancontext)) if on]
+        say(
+            f"    simulation (autumn{'' if need_summer else ' + summer'}) {_took(*clock.lap('simulation'))}"
+            + (f"; {' and '.join(beside)} in a side process beside it and the training" if beside else "")
+        )
         return _after_autumn(cfg, preset, seed, runs, seasons, side, clock, say, scancontext, progress)
     finally:
         if side is not None:
