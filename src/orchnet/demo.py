@@ -60,11 +60,10 @@ def _side_work(
     (None), and their model inputs built (the cross-season evaluation's input cache in `inputs`, the
     same one it would build itself); it starts with the main process's autumn simulation. Then, once
     the main process has sent autumn's folder over `autumn_rx`, ("scancontext", [(k, MethodResult,
-    wall s, CPU s), ...]): with `scancontext`, Scan Context at the radii scancontext_radii(cfg)[k] on the
-    demo's test anchors
-    (`demo_test_anchors`: the split the training draws), each radius taken from the shared `counter`,
-    so that the main process, done with its own work, takes those not started yet. ("error",
-    exception) instead of either when it fails.
+    wall s, CPU s), ...]): with `scancontext`, Scan Context at the radii scancontext_radii(cfg)[k] on
+    the demo's test anchors (`demo_test_anchors`: the split the training draws), each radius taken
+    from the shared `counter`, so that the main process, done with its own work, takes those not
+    started yet. ("error", exception) instead of either when it fails.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle; it terminates us
     # Lowest CPU priority: the training's two torch threads wait for each other at every parallel region, so a
