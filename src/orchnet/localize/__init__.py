@@ -1,6 +1,7 @@
 """AMCL localisation on a 2-D orchard map, with ORCHNet (or any descriptor) loop proposals."""
 
 from orchnet.localize.amcl import Amcl, AmclStep
+from orchnet.localize.gate import BeliefGate
 from orchnet.localize.gridmap import GridMap, band_points, build_map, load_map, save_map, scan_band
 from orchnet.localize.odometry import kiss_odometry, poses_to_se2, simulated_odometry
 from orchnet.localize.proposals import DescriptorProposer, LoopProposer
@@ -8,6 +9,7 @@ from orchnet.localize.proposals import DescriptorProposer, LoopProposer
 __all__ = [
     "Amcl",
     "AmclStep",
+    "BeliefGate",
     "DescriptorProposer",
     "GridMap",
     "LoopProposer",
