@@ -227,3 +227,27 @@ def test_verified_proposer_odometry_check_refuses_a_proposal_the_recent_ones_con
     np.testing.assert_allclose(p20[0, :2], [20.0, 4.0], atol=1e-9)
     with pytest.raises(Exception, match="odometry"):
         prop.set_odometry(np.zeros((5, 2)))
+
+
+def test_scene_threshold_is_the_detectors_rule_on_the_query_own_scan(world):  # noqa: F811
+    from orchnet.localize.odometry import poses_to_se2
+    from orchnet.localize.proposals import DescriptorProposer, VerifiedProposer
+    from orchnet.loops.aliasing import register_from
+    from orchnet.loops.verify import Verifier
+
+    seq = world["seq"]
+    poses = np.asarray(seq.poses, dtype=np.float64)
+    desc = np.eye(len(poses), dtype=np.float32)
+    base = DescriptorProposer(desc, poses_to_se2(poses), desc, top_n=1, use_faiss=False)
+    v = Verifier()
+    prop = VerifiedProposer(base, poses, seq.scan, seq.scan, verifier=v)
+    q = v.prepare(seq.scan(40))
+    assert prop._scene_threshold(40, q) is None  # off by default
+    prop.scene_threshold = True
+    prop.set_odometry(poses)
+    got = prop._scene_threshold(40, q)
+    # independently: the latest earlier frame at least relative_gap_m away, registered from the odometry seed
+    k = max(i for i in range(40) if np.linalg.norm(poses[i, :3, 3] - poses[40, :3, 3]) >= v.relative_gap_m)
+    fit, _ = register_from(v, q, v.prepare(seq.scan(k)), np.linalg.inv(poses[k]) @ poses[40], coarse=True)
+    expected = min(v.threshold, max(v.relative_floor, v.relative_threshold * fit))
+    assert got == pytest.approx(expected, abs=1e-9) and v.relative_floor <= got <= v.threshold

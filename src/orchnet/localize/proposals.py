@@ -188,7 +188,8 @@ class VerifiedProposer:
         self.aliasing: AliasingSettings = aliasing
         self._filter = AliasingFilter(aliasing)
         self._db_cache: dict[int, object] = {}
-        self.odometry: np.ndarray | None = None  # (Q, 4, 4) query odometry poses for the odometry test
+        self.odometry: np.ndarray | None = None  # (Q, 4, 4) query odometry poses (odometry test, own scan)
+        self.scene_threshold = False  # the detector's scene-relative fitness threshold (_scene_threshold)
         self.registrations = 0
         self.lane_registrations = 0
         self.accepted = 0
@@ -207,6 +208,34 @@ class VerifiedProposer:
         if p.ndim != 3 or p.shape[1:] != (4, 4):
             raise DataError(f"query odometry: expected (Q, 3) or (Q, 4, 4) poses, got shape {p.shape}")
         self.odometry = p
+
+    def _scene_threshold(self, query: int, q) -> float | None:
+        """The loop detector's scene-relative fitness threshold for this query (None: the verifier's fixed one).
+
+        As `LoopDetector` does: the query scan is registered to its own scan `relative_gap_m` back
+        along the odometry (`relative_lag` frames back without odometry), and a candidate needs
+        `Verifier.scene_threshold` of that fitness. Only with `scene_threshold` on and a small_gicp
+        Verifier whose rule is on.
+        """
+        from orchnet.loops.aliasing import register_from
+        from orchnet.loops.verify import Verifier
+
+        v = self.verifier
+        if not self.scene_threshold or not isinstance(v, Verifier) or v.relative_threshold <= 0:
+            return None
+        own, seed = None, np.eye(4)
+        if self.odometry is not None and query < len(self.odometry):
+            here = self.odometry[query]
+            for k in range(query - 1, max(-1, query - 64), -1):
+                if float(np.linalg.norm(self.odometry[k][:3, 3] - here[:3, 3])) >= v.relative_gap_m:
+                    own, seed = k, np.linalg.inv(self.odometry[k]) @ here
+                    break
+        elif query - v.relative_lag >= 0:
+            own = query - v.relative_lag
+        if own is None:
+            return None
+        fit, _ = register_from(v, q, v.prepare(self.query_scans(own)), seed, coarse=True)
+        return v.scene_threshold(float(fit))
 
     def _db(self, j: int):
         if j not in self._db_cache:
@@ -236,11 +265,18 @@ class VerifiedProposer:
             raise DataError("VerifiedProposer: expected a query frame index")
         idx, dist = self.base.candidates(query)
         q = self.verifier.prepare(self.query_scans(int(query)))
+        threshold = self._scene_threshold(int(query), q)
         cands = []
         for j, d in zip(idx, dist):
             v = self.verifier.register(q, self._db(int(j)))
             self.registrations += 1
             why = None if v.accepted else f"fitness: {v.fitness:.3f}, registration refused"
+            if threshold is not None:
+                from orchnet.loops.aliasing import registration_reason
+
+                t = float(np.linalg.norm(v.relative_pose[:3, 3]))
+                why = registration_reason(v.fitness, t, threshold, self.verifier.max_translation)
+                v.accepted = why is None
             cands.append(LoopCandidate(int(query), int(j), float(d), v.fitness, v.relative_pose, v.accepted, why))
         if self.aliasing.enabled:
             pose = None

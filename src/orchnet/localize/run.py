@@ -266,6 +266,7 @@ def checkpoint_proposer(
             query_seq.scan,
             aliasing=proposal_aliasing(cfg, spacing),
         )
+        prop.scene_threshold = bool(cfg.loop_scene_threshold)
     info = {
         "checkpoint": str(checkpoint),
         "verified": bool(cfg.loop_verify),
@@ -308,8 +309,8 @@ def run_experiment(
     points = scan_points_2d(query_seq, cfg, np.random.default_rng([cfg.seed, 13]), progress=progress)
     from orchnet.localize.proposals import VerifiedProposer
 
-    if isinstance(proposer, VerifiedProposer) and proposer.aliasing.odometry:
-        proposer.set_odometry(odom)
+    if isinstance(proposer, VerifiedProposer):
+        proposer.set_odometry(odom)  # the odometry test and the own scan of the scene-relative threshold
     runs = compare(grid, points, odom, reference, query_seq.timestamps, cfg, proposer, proposer_name, progress)
     odom_world = anchor_se2(odom, reference[0])
     summary = {

@@ -97,6 +97,11 @@ class LocalizeConfig(Section):
         description="the loop detector's odometry consistency vote: a proposal must agree, through the "
         "odometry, with at least as many of the recent proposals as it disagrees with",
     )
+    loop_scene_threshold: bool = Field(
+        False,
+        description="the loop detector's scene-relative fitness threshold (Verifier.scene_threshold from the "
+        "query registered to its own scan a metre back); off: the verifier's fixed threshold",
+    )
     # belief gate: once converged, a far proposal needs consistent evidence before it is injected
     loop_gate: bool = Field(True, description="hold far proposals back from a converged filter (docs/localize.md)")
     loop_gate_m: float = Field(2.0, gt=0, description="metres: a proposal farther than this from the estimate is 'far'")
