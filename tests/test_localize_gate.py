@@ -115,7 +115,7 @@ class _WrongLaneBurst:
 def test_gate_keeps_a_converged_filter_off_a_wrong_lane_burst(world):  # noqa: F811
     seq, grid, path = world["seq"], world["grid"], world["path"]
     # every resampled particle comes from the proposals: an injected wrong lane is the whole belief
-    cfg = world["cfg"].model_copy(update={"init": "known", "loop_ratio": 1.0, "loop_gate_k": 5})
+    cfg = world["cfg"].model_copy(update={"init": "known", "loop_ratio": 1.0, "loop_gate": True, "loop_gate_k": 5})
     pts = scan_points_2d(seq, cfg, np.random.default_rng(0))
     odom = _odometry(world)
     runs = compare(grid, pts, odom, path, seq.timestamps, cfg, _WrongLaneBurst(path), "burst")
@@ -175,7 +175,7 @@ def test_amcl_draws_the_track_share_once_a_far_track_completes(world):  # noqa: 
         def propose(self, query):
             return np.array([[20.0, 6.0, 0.0]]), np.array([1.0])
 
-    cfg = world["cfg"].model_copy(update={"loop_gate_k": 3, "loop_gate_track_ratio": 0.5})
+    cfg = world["cfg"].model_copy(update={"loop_gate": True, "loop_gate_k": 3, "loop_gate_track_ratio": 0.5})
     amcl = Amcl(world["grid"], cfg, np.random.default_rng(0), Far())
     amcl.init_pose(np.array([5.0, 2.0, 0.0]), 0.1, 0.01)
     amcl.step(np.zeros(3), np.zeros((0, 2)))  # first frame: the estimate is computed, the belief is tight

@@ -103,7 +103,11 @@ class LocalizeConfig(Section):
         "query registered to its own scan a metre back); off: the verifier's fixed threshold",
     )
     # belief gate: once converged, a far proposal needs consistent evidence before it is injected
-    loop_gate: bool = Field(True, description="hold far proposals back from a converged filter (docs/localize.md)")
+    loop_gate: bool = Field(
+        False,
+        description="hold far proposals back from a converged filter (off: on v2 it cost more than it "
+        "saved; docs/localize.md)",
+    )
     loop_gate_m: float = Field(2.0, gt=0, description="metres: a proposal farther than this from the estimate is 'far'")
     loop_gate_mass: float = Field(
         0.5, gt=0, le=1, description="converged = this share of the weight lies within loop_gate_m of the estimate"
