@@ -140,6 +140,54 @@ def score_loops(accepted: list[Any], gt: Any) -> dict[str, Any]:
     }
 
 
+#: a loop whose registered relative pose is off the poses' by more than this is pose-wrong (orchnet slam's rule)
+POSE_WRONG_M, POSE_WRONG_DEG = 1.0, 5.0
+
+
+def pose_scores(accepted: list[Any], match_poses: Any, query_poses: Any) -> dict[str, Any]:
+    """How far accepted loops' registered relative poses lie from those the two runs' poses imply.
+
+    The ground truth's place rule (same lane, within r_th) counts a loop registered a few trees along
+    the row as true; a pose graph does not. `pose_wrong`: loops off by more than POSE_WRONG_M metres or
+    POSE_WRONG_DEG degrees (the dataset's poses carry their own error: a simulated run's GNSS noise is
+    centimetres, with float episodes of ~0.3 m). `precision_pose`: loops that are a true place and
+    pose-right, over the accepted ones. Loops without a relative pose (no verification) or without
+    finite poses are left out (`pose_checked`).
+    """
+    import numpy as np
+
+    from orchnet.slam.metrics import relative_pose_error
+
+    errs = []
+    for c in accepted:
+        if c.relative_pose is None:
+            continue
+        pm, pq = np.asarray(match_poses[c.match]), np.asarray(query_poses[c.query])
+        if not (np.isfinite(pm).all() and np.isfinite(pq).all()):
+            continue
+        errs.append((c, *relative_pose_error(c.relative_pose, pm, pq)))
+    wrong = [c for c, t, r in errs if t > POSE_WRONG_M or r > POSE_WRONG_DEG]
+    return {
+        "pose_checked": len(errs),
+        "pose_wrong": len(wrong),
+        "pose_error_median_m": round(float(np.median([t for _, t, _ in errs])), 3) if errs else None,
+        "pose_error_max_m": round(float(max(t for _, t, _ in errs)), 3) if errs else None,
+        "_pose_wrong_ids": {(c.query, c.match) for c in wrong},
+    }
+
+
+def _with_pose_scores(metrics: dict[str, Any], accepted: list[Any], match_poses: Any, query_poses: Any, gt: Any):
+    """metrics plus pose_scores and precision_pose (true place and pose-right / accepted)."""
+    ps = pose_scores(accepted, match_poses, query_poses)
+    bad = ps.pop("_pose_wrong_ids")
+    good = sum(
+        1 for c in accepted if c.match in set(gt.positives_of(c.query).tolist()) and (c.query, c.match) not in bad
+    )
+    n = len(accepted)
+    precision_pose = good / n if n and ps["pose_checked"] == n else None
+    return {**metrics, **ps, "precision_pose": precision_pose}
+
+
 def register(app: typer.Typer) -> None:
     """Add the loop-closure commands to the app."""
 
@@ -436,10 +484,16 @@ def _detect(
     part = seq.subset(np.arange(n)) if n < len(seq) else seq
     if map_db is None:
         metrics = loop_metrics(accepted, part, gt)
+        if metrics is not None and verify:
+            from orchnet.evaluation.gt_settings import ground_truth
+
+            metrics = _with_pose_scores(metrics, accepted, part.poses, part.poses, ground_truth(part, gt))
     elif np.isfinite(det.poses).all() and np.isfinite(part.poses).all() and len(det):
         mgt = map_ground_truth(det.poses, part.poses, gt.r_th, det.aliasing.row_spacing)
         rule = "same lane (across the heading < row spacing / 2)"
         metrics = {**score_loops(accepted, mgt), "r_th": gt.r_th, "window": None, "warmup": None, "rule": rule}
+        if verify:
+            metrics = _with_pose_scores(metrics, accepted, det.poses, part.poses, mgt)
     else:
         metrics = None
     return {
