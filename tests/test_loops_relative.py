@@ -79,8 +79,11 @@ def _expected_own(seq, i: int, poses: bool, v) -> float:
 @pytest.mark.parametrize("poses", [True, False])
 def test_own_fitness_uses_the_scan_a_metre_or_a_lag_back(tiny_checkpoint, autumn, poses):
     from orchnet.loops import LoopDetector
+    from orchnet.loops.verify import Verifier
 
-    det = LoopDetector.from_checkpoint(tiny_checkpoint, window=3, top_k=2, verify=True)
+    det = LoopDetector.from_checkpoint(
+        tiny_checkpoint, window=3, top_k=2, verify=True, verifier=Verifier(relative_threshold=0.95)
+    )
     owns, thrs = _feed(det, autumn, poses)
     v = det.verifier
     for i in range(N):
@@ -125,10 +128,10 @@ def test_cli_relative_threshold_reaches_the_json_and_bad_values_exit_2(tiny_chec
 
     base = ["detect", "--dataset", str(tiny_orchard["autumn"]), "--checkpoint", str(tiny_checkpoint), "--verify"]
     base += ["--max-frames", "12", "--json", "--no-progress"]
-    off = _orchnet(*base, "--out", str(tmp_path / "off.csv"), "--relative-threshold", "0")
+    off = _orchnet(*base, "--out", str(tmp_path / "off.csv"))  # off by default
     assert off.returncode == 0, off.stderr
     assert json.loads(off.stdout)["relative_threshold"] == 0.0
-    on = _orchnet(*base, "--out", str(tmp_path / "on.csv"))
+    on = _orchnet(*base, "--out", str(tmp_path / "on.csv"), "--relative-threshold", "0.95")
     assert on.returncode == 0, on.stderr
     assert json.loads(on.stdout)["relative_threshold"] == 0.95
     bad = _orchnet(*base, "--out", str(tmp_path / "bad.csv"), "--relative-threshold", "1.5")

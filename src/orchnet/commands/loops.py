@@ -234,7 +234,7 @@ def register(app: typer.Typer) -> None:
             None,
             "--relative-threshold",
             help="With --verify: a candidate needs min(threshold, max(0.7, R x the scan's fitness against its own "
-            "scan a metre back)) (default 0.95; 0: the fixed threshold only).",
+            "scan a metre back) (default 0: the fixed threshold only; 0.95 measured in docs/loops.md).",
         ),
         top_k: int = typer.Option(5, "--top-k", help="Candidates searched (and verified) per scan."),
         index: str = typer.Option("exact", "--index", help="Index: exact, hnsw or ivf (faiss, for large maps)."),

@@ -30,18 +30,22 @@ pairs (autumn and summer, all accepted ones included) the looser steps cut the G
 (1.6x less registration time), changed no decision and moved the fitness by at most 0.014 and an
 accepted pose by at most 0.1 m.
 
-Scene-relative acceptance (`relative_threshold` 0.95, `relative_floor` 0.7; used by the loop detector,
-which knows the stream): how high a fitness the same place can reach depends on the scene, not only on
-the match. Bare autumn trees return a sparse, changing scatter of twigs, so two scans of the same spot a
-metre apart overlap less than two scans of a leafy wall. The detector registers each query to its own
-scan `relative_gap_m` back along its path (with poses; `relative_lag` scans back without), and a
-candidate then needs min(threshold, max(relative_floor, relative_threshold x that fitness)). Measured
-on the v3 quick orchard, seed 0 (`benchmarks/true_pair_fitness.py`, every 8th anchor, each anchor's
-nearest true revisit and nearest frame of a neighbouring lane): at the fixed 0.8 only 25 % of the true
-autumn revisits pass (summer 68 %, summer on the autumn map 73 %), while the query's own scan a metre
-back reaches a median of 0.78 there; with the relative rule 75 % / 81 % / 83 % pass, and the nearest
-neighbouring-lane frames pass 0 -> 8 %, 8 -> 11 %, 28 -> 36 % (the aliasing tests are there for those).
-The settings were chosen on that seed only. `relative_threshold=0` restores the fixed threshold.
+Scene-relative acceptance (`relative_threshold`, off by default (0); 0.95 with `relative_floor` 0.7 is
+the measured setting; used by the loop detector, which knows the stream): how high a fitness the same
+place can reach depends on the scene, not only on the match. Bare autumn trees return a sparse, changing
+scatter of twigs, so two scans of the same spot a metre apart overlap less than two scans of a leafy
+wall. The detector registers each query to its own scan `relative_gap_m` back along its path (with
+poses; `relative_lag` scans back without), and a candidate then needs min(threshold, max(relative_floor,
+relative_threshold x that fitness)). Measured on the v3 quick orchard, seed 0
+(`benchmarks/true_pair_fitness.py`, every 8th anchor, each anchor's nearest true revisit and nearest
+frame of a neighbouring lane): at the fixed 0.8 only 25 % of the true autumn revisits pass (summer 68 %,
+summer on the autumn map 73 %), while the query's own scan a metre back reaches a median of 0.78 there;
+with the relative rule 75 % / 81 % / 83 % pass, and the nearest neighbouring-lane frames pass 0 -> 8 %,
+8 -> 11 %, 28 -> 36 % (the aliasing tests are there for those). The settings were chosen on that seed
+only. Live on the held-out seed 1000 (docs/loops.md) the rule lifts autumn loop recall from 35 % to 91 %
+but lets two-lane aliases (7 m off) into the summer run (precision 100 -> 94.5 %), so it is not on by
+default: a false loop costs a robot more than a missed one. `relative_threshold=0` (the default) is the
+fixed threshold.
 
 Worker processes (`workers`, default 0): small_gicp holds the GIL while it aligns, so a second core
 is used through processes (orchnet.loops.workers): `register_many` (a query's candidates) and
@@ -149,7 +153,7 @@ class Verifier:
         convergence_m: float = 0.01,
         workers: int = 0,
         worker_cache: int = 2048,
-        relative_threshold: float = 0.95,
+        relative_threshold: float = 0.0,
         relative_floor: float = 0.7,
         relative_gap_m: float = 1.0,
         relative_lag: int = 4,
