@@ -365,6 +365,40 @@ def ablation_block(
     return "\n".join(out)
 
 
+DEMO_NAMES = {
+    "orchnet": "PointNet + ORCHNet",
+    "scancontext-15m": "Scan Context 15 m (training-free, the networks' crop)",
+    "scancontext-80m": "Scan Context 80 m (training-free, its published radius)",
+}
+
+
+def demo_block(run: Path) -> str:
+    """The README's demo table from an `orchnet demo` run folder (its metrics.json): R@1 and R@1 % per method."""
+    d = json.loads((run / "metrics.json").read_text())
+    out = [
+        "| Method | same season R@1 | same season R@1% | cross season R@1 | cross season R@1% |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    chance = None
+    for r in d["results"]:
+        name = DEMO_NAMES.get(r["aggregator"], f"{r['backbone']} + {r['aggregator']}")
+        ss, cs = r["same_season"], r.get("cross_season") or {}
+        cells = [_pct(ss["recall"]["1"]), _pct(ss["recall_1pct"])]
+        cells += [_pct(cs["recall"]["1"]), _pct(cs["recall_1pct"])] if cs else ["-", "-"]
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+        chance = chance or (ss["chance"], cs.get("chance"))
+    if chance:
+        sc, cc = chance
+        cells = [_pct(sc["1"]), _pct(sc["1pct"])] + ([_pct(cc["1"]), _pct(cc["1pct"])] if cc else ["-", "-"])
+        out.append("| *chance level* | " + " | ".join(f"*{c}*" for c in cells) + " |")
+    sec = d["settings"].get("seconds", {})
+    timed = {k: v for k, v in sec.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    steps = ", ".join(f"{k.replace('_', ' ')} {v:g} s" for k, v in timed.items())
+    note = f"(Copied from the run's metrics.json by `python scripts/docs_tables.py --demo RUN`; its steps: {steps}.)"
+    out += ["", note]
+    return "\n".join(out)
+
+
 BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "scancontext-tiny": ("docs/evaluation.md", scancontext_tiny),
     "demo-tiny": ("docs/training.md", demo_tiny),
@@ -405,8 +439,17 @@ def main() -> None:
         nargs="+",
         help="sim_ablation output folders with the v3 variants: rewrite docs/sim.md's sim-ablation-v3 block",
     )
+    ap.add_argument("--demo", type=Path, help="an `orchnet demo` run folder: rewrite the README's demo-quick block")
     args = ap.parse_args()
     stale = []
+    if args.demo:
+        path = REPO / "README.md"
+        text = path.read_text()
+        new = replace_block(text, "demo-quick", demo_block(args.demo))
+        if new != text:
+            path.write_text(new)
+            print("updated: README.md: demo-quick")
+        return
     if args.ablation_v3:
         path = REPO / "docs" / "sim.md"
         text = path.read_text()

@@ -127,3 +127,28 @@ def test_ablation_block_has_every_variant_mean_over_training_seeds_and_the_chang
     (b / "results.jsonl").write_text(json.dumps(rows[3]) + "\n")
     with pytest.raises(SystemExit, match="no results for variant"):
         docs_tables.ablation_block([a, b])
+
+
+def test_demo_block_copies_each_method_and_the_chance_level(docs_tables, tmp_path):
+    def result(agg, s1, s1p, c1, c1p):
+        return {
+            "backbone": "pointnet" if agg == "orchnet" else "none",
+            "aggregator": agg,
+            "same_season": {"recall": {"1": s1}, "recall_1pct": s1p, "chance": {"1": 0.0403, "1pct": 0.4937}},
+            "cross_season": {"recall": {"1": c1}, "recall_1pct": c1p, "chance": {"1": 0.0391, "1pct": 0.3951}},
+        }
+
+    metrics = {
+        "results": [
+            result("orchnet", 0.17, 0.805, 0.156, 0.773),
+            result("scancontext-80m", 0.682, 0.906, 0.369, 0.871),
+        ],
+        "settings": {"seconds": {"simulation": 137.2, "beside": True, "total": 306.9}},
+    }
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    body = docs_tables.demo_block(tmp_path)
+    lines = body.splitlines()
+    assert lines[2] == "| PointNet + ORCHNet | 17.0 | 80.5 | 15.6 | 77.3 |"
+    assert lines[3].endswith("| 68.2 | 90.6 | 36.9 | 87.1 |") and lines[3].startswith("| Scan Context 80 m")
+    assert lines[4] == "| *chance level* | *4.0* | *49.4* | *3.9* | *39.5* |"
+    assert "simulation 137.2 s" in body and "total 306.9 s" in body and "beside" not in body
