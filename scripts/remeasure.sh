@@ -17,6 +17,7 @@ PY="${PYTHON:-$REPO/.venv/bin/python}"
 ORCHNET="$(dirname "$PY")/orchnet"
 ABL="$PY $REPO/benchmarks/sim_ablation.py"
 CAP="--train-config bench-cpu-cap"
+SHIPPED="$REPO/src/orchnet/weights/orchnet-quick.pt"
 
 STEPS=(
   targets-quick targets-long targets-paper
@@ -74,9 +75,9 @@ step_slam() {
   done
 }
 step_localize() {
-  "$ORCHNET" localize --map-run "$Q/autumn" --query-run "$Q/summer" --odometry sim --init global \
+  "$ORCHNET" localize --map-run "$Q/autumn" --query-run "$Q/summer" --odometry sim --init global --checkpoint "$SHIPPED" \
     --kidnap-at 770 --preset quick --out "$1/cross-sim" --json > "$1/cross-sim.json"
-  "$ORCHNET" localize --map-run "$Q/autumn" --query-run "$Q/summer" --odometry kiss --init global \
+  "$ORCHNET" localize --map-run "$Q/autumn" --query-run "$Q/summer" --odometry kiss --init global --checkpoint "$SHIPPED" \
     --kidnap-at 770 --preset quick --out "$1/cross-kiss" --json > "$1/cross-kiss.json"
 }
 step_tables() {
