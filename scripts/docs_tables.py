@@ -399,6 +399,46 @@ def demo_block(run: Path) -> str:
     return "\n".join(out)
 
 
+LOCALIZE_FILTERS = (("amcl", "AMCL"), ("amcl_recovery", "AMCL + recovery"), ("amcl_orchnet", "AMCL + ORCHNet"))
+
+
+def _fmt(v, unit: str = "", pct: bool = False) -> str:
+    if v is None:
+        return "never" if unit == " s" else "–"
+    return f"{100 * v:.0f} %" if pct else f"{v:.2f}{unit}" if unit == " m" else f"{v:.1f}{unit}"
+
+
+def localize_block(folder: Path) -> str:
+    """docs/localize.md's v3 table: every `orchnet localize --json` output (*.json) in `folder`, one column a filter."""
+    out = []
+    for path in sorted(folder.glob("*.json")):
+        d = json.loads(path.read_text())
+        out += [
+            f"`{path.stem}` ({d['odometry_mode']} odometry, {d['frames']} query frames, kidnapping at frame "
+            f"{d['kidnap_at']}; verified proposals: {d['verification']['accepted']} of "
+            f"{d['verification']['registrations']} registrations accepted):",
+            "",
+            "| metric | " + " | ".join(name for _, name in LOCALIZE_FILTERS) + " |",
+            "|---|" + "---:|" * len(LOCALIZE_FILTERS),
+        ]
+        rows = [
+            ("time localised (< 2 m)", "localized_share", "", True),
+            ("localised after convergence", "localized_share_after_convergence", "", True),
+            ("converged after", "converge_time_s", " s", False),
+            ("largest jump from a localised estimate", "max_jump_m", " m", False),
+            ("recovered after the kidnapping", "recovery_time_s", " s", False),
+            ("ATE RMSE while tracking", "ate_rmse_tracking_m", " m", False),
+            ("final error", "final_error_m", " m", False),
+        ]
+        for label, key, unit, pct in rows:
+            cells = [_fmt(d[f].get(key), unit, pct) for f, _ in LOCALIZE_FILTERS]
+            out.append(f"| {label} | " + " | ".join(cells) + " |")
+        odo = d["odometry"]
+        out += ["", f"(odometry alone: ATE RMSE {odo['ate_rmse_m']:.2f} m, final {odo['final_error_m']:.2f} m)", ""]
+    out.append(f"(Copied from the JSON files by `python scripts/docs_tables.py --localize {folder.name}`.)")
+    return "\n".join(out)
+
+
 BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
     "scancontext-tiny": ("docs/evaluation.md", scancontext_tiny),
     "demo-tiny": ("docs/training.md", demo_tiny),
@@ -440,8 +480,17 @@ def main() -> None:
         help="sim_ablation output folders with the v3 variants: rewrite docs/sim.md's sim-ablation-v3 block",
     )
     ap.add_argument("--demo", type=Path, help="an `orchnet demo` run folder: rewrite the README's demo-quick block")
+    ap.add_argument("--localize", type=Path, help="folder of `orchnet localize --json` outputs: docs/localize.md block")
     args = ap.parse_args()
     stale = []
+    if args.localize:
+        path = REPO / "docs" / "localize.md"
+        text = path.read_text()
+        new = replace_block(text, "localize-v3", localize_block(args.localize))
+        if new != text:
+            path.write_text(new)
+            print("updated: docs/localize.md: localize-v3")
+        return
     if args.demo:
         path = REPO / "README.md"
         text = path.read_text()

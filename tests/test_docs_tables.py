@@ -152,3 +152,34 @@ def test_demo_block_copies_each_method_and_the_chance_level(docs_tables, tmp_pat
     assert lines[3].endswith("| 68.2 | 90.6 | 36.9 | 87.1 |") and lines[3].startswith("| Scan Context 80 m")
     assert lines[4] == "| *chance level* | *4.0* | *49.4* | *3.9* | *39.5* |"
     assert "simulation 137.2 s" in body and "total 306.9 s" in body and "beside" not in body
+
+
+def test_localize_block_has_a_column_per_filter_from_the_json(docs_tables, tmp_path):
+    def filt(share, conv, jump, final):
+        return {
+            "localized_share": share,
+            "localized_share_after_convergence": share,
+            "converge_time_s": conv,
+            "max_jump_m": jump,
+            "recovery_time_s": None,
+            "ate_rmse_tracking_m": None,
+            "final_error_m": final,
+        }
+
+    d = {
+        "odometry_mode": "sim",
+        "frames": 10,
+        "kidnap_at": 5,
+        "verification": {"accepted": 3, "registrations": 40},
+        "odometry": {"ate_rmse_m": 1.234, "final_error_m": 2.0},
+        "amcl": filt(0.0, None, None, 50.0),
+        "amcl_recovery": filt(0.1, 9.0, 1.0, 40.0),
+        "amcl_orchnet": filt(0.874, 1.2, 3.251, 0.05),
+    }
+    (tmp_path / "cross-sim.json").write_text(json.dumps(d))
+    lines = docs_tables.localize_block(tmp_path).splitlines()
+    assert "| time localised (< 2 m) | 0 % | 10 % | 87 % |" in lines
+    assert "| converged after | never | 9.0 s | 1.2 s |" in lines
+    assert "| largest jump from a localised estimate | – | 1.00 m | 3.25 m |" in lines
+    assert "| final error | 50.00 m | 40.00 m | 0.05 m |" in lines
+    assert any("3 of 40 registrations" in ln for ln in lines)
