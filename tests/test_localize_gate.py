@@ -239,7 +239,7 @@ def test_scene_threshold_is_the_detectors_rule_on_the_query_own_scan(world):  # 
     poses = np.asarray(seq.poses, dtype=np.float64)
     desc = np.eye(len(poses), dtype=np.float32)
     base = DescriptorProposer(desc, poses_to_se2(poses), desc, top_n=1, use_faiss=False)
-    v = Verifier()
+    v = Verifier(relative_threshold=0.95)
     prop = VerifiedProposer(base, poses, seq.scan, seq.scan, verifier=v)
     q = v.prepare(seq.scan(40))
     assert prop._scene_threshold(40, q) is None  # off by default
@@ -251,3 +251,16 @@ def test_scene_threshold_is_the_detectors_rule_on_the_query_own_scan(world):  # 
     fit, _ = register_from(v, q, v.prepare(seq.scan(k)), np.linalg.inv(poses[k]) @ poses[40], coarse=True)
     expected = min(v.threshold, max(v.relative_floor, v.relative_threshold * fit))
     assert got == pytest.approx(expected, abs=1e-9) and v.relative_floor <= got <= v.threshold
+
+
+def test_loop_scene_threshold_turns_the_measured_rule_on_in_the_proposer(world, tiny_checkpoint):  # noqa: F811
+    from orchnet.localize.run import checkpoint_proposer
+    from orchnet.loops.verify import MEASURED_RELATIVE_THRESHOLD
+
+    seq = world["seq"].subset(np.arange(12))
+    on = world["cfg"].model_copy(update={"loop_verify": True, "loop_scene_threshold": True})
+    prop, _ = checkpoint_proposer(tiny_checkpoint, seq, seq, on)
+    assert prop.scene_threshold and prop.verifier.relative_threshold == MEASURED_RELATIVE_THRESHOLD
+    off = world["cfg"].model_copy(update={"loop_verify": True, "loop_scene_threshold": False})
+    prop, _ = checkpoint_proposer(tiny_checkpoint, seq, seq, off)
+    assert not prop.scene_threshold and prop.verifier.relative_threshold == 0.0

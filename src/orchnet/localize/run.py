@@ -267,6 +267,11 @@ def checkpoint_proposer(
             aliasing=proposal_aliasing(cfg, spacing),
         )
         prop.scene_threshold = bool(cfg.loop_scene_threshold)
+        if prop.scene_threshold and prop.verifier.relative_threshold <= 0:
+            from orchnet.loops.verify import MEASURED_RELATIVE_THRESHOLD
+
+            # the verifier's own default is off; the setting asks for the measured rule
+            prop.verifier.relative_threshold = MEASURED_RELATIVE_THRESHOLD
     info = {
         "checkpoint": str(checkpoint),
         "verified": bool(cfg.loop_verify),

@@ -70,6 +70,9 @@ from orchnet.errors import ConfigError, DataError
 if TYPE_CHECKING:
     from orchnet.loops.workers import RegistrationPool
 
+#: the scene-relative threshold measured in docs/loops.md (chosen on v3 seed 0); the default is 0 (off)
+MEASURED_RELATIVE_THRESHOLD = 0.95
+
 #: PreparedScan.key: unique within this process (a worker caches a scan's structures under it)
 _keys = itertools.count()
 
