@@ -26,6 +26,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 
+def own_back(pos: np.ndarray, q: int) -> int:
+    """The latest frame of the last 40 before q lying >= 1 m from it (the query's own earlier scan), or -1."""
+    back = np.arange(q - 1, max(q - 40, -1), -1)
+    far = back[np.linalg.norm(pos[back] - pos[q], axis=1) >= 1.0] if len(back) else back
+    return int(far[0]) if len(far) else -1
+
+
 def pairs_of(seq, gt, every: int, spacing: float) -> list[tuple[int, int, int, int]]:
     """(query, true match, lane look-alike or -1, own earlier frame >= 1 m back or -1) for every
     `every`-th anchor."""
@@ -42,9 +49,7 @@ def pairs_of(seq, gt, every: int, spacing: float) -> list[tuple[int, int, int, i
         dd = np.linalg.norm(pos[older] - pos[q], axis=1)
         cand = older[(dd > 0.5 * spacing) & (dd < 1.5 * spacing) & ~np.isin(older, gt.positives_of(q))]
         f = int(cand[np.argmin(np.linalg.norm(pos[cand] - pos[q], axis=1))]) if len(cand) else -1
-        back = np.arange(q - 1, max(q - 40, -1), -1)
-        far = back[np.linalg.norm(pos[back] - pos[q], axis=1) >= 1.0] if len(back) else back
-        out.append((q, t, f, int(far[0]) if len(far) else -1))
+        out.append((q, t, f, own_back(pos, q)))
     return out
 
 
@@ -61,9 +66,7 @@ def cross_pairs_of(seq, db, r_th: float, every: int, spacing: float) -> list[tup
         t = int(np.flatnonzero(same)[np.argmin(d[same])])
         other = (d > 0.5 * spacing) & (d < 1.5 * spacing) & (db.rows != seq.rows[q])
         f = int(np.flatnonzero(other)[np.argmin(d[other])]) if other.any() else -1
-        back = np.arange(q - 1, max(q - 40, -1), -1)
-        far = back[np.linalg.norm(pos[back] - pos[q], axis=1) >= 1.0] if len(back) else back
-        out.append((q, t, f, int(far[0]) if len(far) else -1))
+        out.append((q, t, f, own_back(pos, q)))
     return out
 
 

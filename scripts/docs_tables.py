@@ -455,6 +455,16 @@ def replace_block(text: str, name: str, body: str) -> str:
     return pattern.sub(lambda m: m.group(1) + body.rstrip() + "\n" + m.group(3), text)
 
 
+def rewrite_block(doc: str, name: str, body: str) -> None:
+    """Replace block NAME of REPO/doc with `body`, writing the file (and saying so) only when it changes."""
+    path = REPO / doc
+    text = path.read_text()
+    new = replace_block(text, name, body)
+    if new != text:
+        path.write_text(new)
+        print(f"updated: {doc}: {name}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="only report stale blocks (exit 1 if any)")
@@ -484,57 +494,27 @@ def main() -> None:
     args = ap.parse_args()
     stale = []
     if args.localize:
-        path = REPO / "docs" / "localize.md"
-        text = path.read_text()
-        new = replace_block(text, "localize-v3", localize_block(args.localize))
-        if new != text:
-            path.write_text(new)
-            print("updated: docs/localize.md: localize-v3")
+        rewrite_block("docs/localize.md", "localize-v3", localize_block(args.localize))
         return
     if args.demo:
-        path = REPO / "README.md"
-        text = path.read_text()
-        new = replace_block(text, "demo-quick", demo_block(args.demo))
-        if new != text:
-            path.write_text(new)
-            print("updated: README.md: demo-quick")
+        rewrite_block("README.md", "demo-quick", demo_block(args.demo))
         return
     if args.ablation_v3:
-        path = REPO / "docs" / "sim.md"
-        text = path.read_text()
         body = ablation_block(args.ablation_v3, ABLATION_V3_ROWS, "generator v3", partial=True).replace(
             "--ablation ", "--ablation-v3 "
         )
-        new = replace_block(text, "sim-ablation-v3", body)
-        if new != text:
-            path.write_text(new)
-            print("updated: docs/sim.md: sim-ablation-v3")
+        rewrite_block("docs/sim.md", "sim-ablation-v3", body)
         return
     if args.ablation:
-        path = REPO / "docs" / "sim.md"
-        text = path.read_text()
-        new = replace_block(text, "sim-ablation", ablation_block(args.ablation))
-        if new != text:
-            path.write_text(new)
-            print("updated: docs/sim.md: sim-ablation")
+        rewrite_block("docs/sim.md", "sim-ablation", ablation_block(args.ablation))
         return
     if args.targets:
         body = targets_block(args.targets)
         for doc in ("README.md", "docs/sim.md"):
-            path = REPO / doc
-            text = path.read_text()
-            new = replace_block(text, "sim-targets", body)
-            if new != text:
-                path.write_text(new)
-                print(f"updated: {doc}: sim-targets")
+            rewrite_block(doc, "sim-targets", body)
         return
     if args.bench is not None:
-        readme = REPO / "README.md"
-        text = readme.read_text()
-        new = replace_block(text, args.block, bench_block(args.bench, args.block))
-        if new != text:
-            readme.write_text(new)
-            print(f"updated: README.md: {args.block}")
+        rewrite_block("README.md", args.block, bench_block(args.bench, args.block))
         return
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.only or BLOCKS:

@@ -39,15 +39,14 @@ def true_poses(run: Path) -> np.ndarray:
 
 def pose_errors(rows: list[dict[str, str]], q_true: np.ndarray, m_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation (m) and rotation (degrees) error of each loop's T_match_query against the truth."""
-    trans, rot = [], []
+    from orchnet.slam.metrics import relative_pose_error
+
+    errs = []
     for r in rows:
-        q, m = int(r["query"]), int(r["match"])
         t = np.eye(4)
         t[:3] = np.array([float(r[f"t{i}{j}"]) for i in range(3) for j in range(4)]).reshape(3, 4)
-        e = np.linalg.inv(np.linalg.inv(m_true[m]) @ q_true[q]) @ t
-        trans.append(float(np.linalg.norm(e[:3, 3])))
-        rot.append(float(np.degrees(np.arccos(np.clip((np.trace(e[:3, :3]) - 1) / 2, -1.0, 1.0)))))
-    return np.array(trans), np.array(rot)
+        errs.append(relative_pose_error(t, m_true[int(r["match"])], q_true[int(r["query"])]))
+    return np.array([e[0] for e in errs]), np.array([e[1] for e in errs])
 
 
 def main() -> int:

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from orchnet.errors import OutputError
+from orchnet.loops.workers import take_next
 
 if TYPE_CHECKING:
     from orchnet.evaluation.result import MethodResult
@@ -89,7 +90,7 @@ def _side_work(
             autumn = autumn_rx.recv()
             anchors = demo_test_anchors(cfg, autumn)
             radii = scancontext_radii(cfg)
-            while (k := take(counter, len(radii))) is not None:
+            while (k := take_next(counter, len(radii))) is not None:
                 w, c = time.perf_counter(), time.process_time()
                 res = run_scancontext(cfg, autumn, path, anchors, progress=False, radius=radii[k])
                 done.append((k, res, time.perf_counter() - w, time.process_time() - c))
@@ -109,16 +110,6 @@ def summer_cached(preset: str, seed: int, cfg, cache: Path) -> bool:
 
     full = sim_cache_folder(preset, seed, cfg, cache)
     return any((f / "summer" / "meta.yaml").is_file() for f in (full, full.with_name(full.name + "-place")))
-
-
-def take(counter, n: int) -> int | None:
-    """The next index 0..n-1 of a shared multiprocessing Value (each taken once, by whichever process asks first)."""
-    with counter.get_lock():
-        k = counter.value
-        if k >= n:
-            return None
-        counter.value = k + 1
-    return k
 
 
 def demo_test_anchors(cfg, autumn: Path) -> np.ndarray:
@@ -141,7 +132,7 @@ class SideProcess:
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=False)
         autumn_rx, self._autumn_tx = ctx.Pipe(duplex=False)
-        self.counter = ctx.Value("i", 0)  # the next Scan Context radius to take (see take)
+        self.counter = ctx.Value("i", 0)  # the next Scan Context radius to take (see take_next)
         self._proc = ctx.Process(
             target=_side_work, args=(child, autumn_rx, self.counter, *args), name="orchnet-demo-side", daemon=True
         )
@@ -339,7 +330,7 @@ def _after_autumn(cfg, preset, seed, runs, seasons, side, clock, say, scancontex
         assert side is not None  # with scancontext there is always a side process
         anchors = r.same_season.anchors
         mine: dict[int, MethodResult] = {}
-        while (k := take(side.counter, len(radii))) is not None:
+        while (k := take_next(side.counter, len(radii))) is not None:
             mine[k] = run_scancontext(cfg, seasons["autumn"], seasons["summer"], anchors, progress, radii[k])
             w, c = clock.lap(f"scancontext {radii[k]:g} m")
             sc_wall, sc_cpu = sc_wall + w, sc_cpu + c

@@ -471,7 +471,8 @@ class LoopDetector:
             self.last_own_fitness = self._own_fitness(prepared, None if pose is None else pose_m, mode)
             self.last_threshold = self.verifier.scene_threshold(self.last_own_fitness)
             cands = self._verify(frame, prepared, d, end, None if pose is None else pose_m, self._filters[mode])
-            self._own[mode].append((None if pose is None else pose_m, prepared))
+            if self.verifier.relative_threshold > 0:  # the scans a later query's own fitness registers to
+                self._own[mode].append((None if pose is None else pose_m, prepared))
         if query:
             self._queries += 1
             return cands

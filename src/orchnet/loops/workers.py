@@ -44,8 +44,9 @@ if TYPE_CHECKING:
 Task = tuple[Any, ...]
 
 
-def _take(counter: Any, n: int) -> int | None:
-    """The next task index of the shared counter, or None when all n are taken."""
+def take_next(counter: Any, n: int) -> int | None:
+    """The next task index 0..n-1 of a shared multiprocessing Value (each taken once, by whichever process
+    asks first), or None when all n are taken."""
     with counter.get_lock():
         i = counter.value
         if i >= n:
@@ -96,7 +97,7 @@ def _worker(conn: Any, counter: Any, params: dict[str, Any]) -> None:
         try:
             query = scans[query_key]
             verifier._gicp_of(query)
-            while (i := _take(counter, len(tasks))) is not None:
+            while (i := take_next(counter, len(tasks))) is not None:
                 done[i] = run_task(verifier, query, tasks[i], scans.__getitem__)
         except Exception as exc:  # reported to the caller, which runs the remaining tasks itself
             conn.send(("error", f"{type(exc).__name__}: {exc}", done))
@@ -191,7 +192,7 @@ class RegistrationPool:
                 except OSError:
                     problems.append("the worker exited")
             results: dict[int, Any] = {}
-            while self.take_part and (i := _take(self._counter, len(tasks))) is not None:
+            while self.take_part and (i := take_next(self._counter, len(tasks))) is not None:
                 results[i] = run_task(verifier, query, tasks[i], lambda s: s)
             self.caller_tasks += len(results)
             for w in sent:
