@@ -1,13 +1,18 @@
 """Online loop detector speed: LoopDetector.add() with the shipped model, verifying the top 5, in scans/s.
 
     .venv/bin/python benchmarks/detector_speed.py [--dataset D] [--start S] [--frames 200] [--top-k 5]
-        [--passes previous current current+worker current+worker/serial-lanes] [--checkpoint C]
+        [--passes previous before before+worker current current+worker current+worker/serial-lanes]
+        [--checkpoint C]
 
 Streams scans of D (default: simulate the `tiny` orchard into a temporary folder) through
 LoopDetector(verify=True, top_k=5), once per pass, in the same process on the same scans:
 
   previous         the Verifier before the looser GICP convergence (0.1 degree / 1 mm steps), one process
   previous2        the same with small_gicp's num_threads=2 (the earlier way to use a second core)
+  before           the current settings on the path before the overlap (Verifier._fast = False: the scan
+                   prepared in this process after describing it, the aliasing tests' proposals registered
+                   one by one after the candidates, Scan Context columns re-derived per pair), one process
+  before+worker    the same with one registration worker process
   current          the current Verifier, one process
   current+worker   the current Verifier with one registration worker process (Verifier(workers=1))
   current+worker/serial-lanes
@@ -25,6 +30,11 @@ alternatives (aliasing tests), then the speed-up of every pass over `previous` (
 whether the accepted loops agree (the worker passes must equal `current` exactly; `previous` within
 the registration's noise). With both worker passes it prints the lane alternatives' time per add()
 of one over the other and whether every candidate's fitness, pose and decision are identical.
+With `before` or `before+worker` it prints current / before and current+worker / before+worker: the
+wall and CPU ratios and on how many adds every candidate's and proposal's match, fitness, pose bits,
+reason and alternative fitness are identical (they must be: the overlap changes no number). With a
+worker on the overlapped path the scan is prepared in the worker while this process describes it,
+so the `prepare` share is the time this process waits for it.
 torch and numba run one thread in every pass. The CPU model and the load average are printed:
 other jobs on the cores slow every wall-time figure down, and the CPU time is then the better
 estimate of an idle machine.
@@ -49,12 +59,16 @@ SENSOR_HZ = 10.0
 PASSES = {
     "previous": {"convergence_deg": 0.1, "convergence_m": 0.001},
     "previous2": {"convergence_deg": 0.1, "convergence_m": 0.001, "num_threads": 2},
+    "before": {},
+    "before+worker": {"workers": 1},
     "current": {},
     "current+worker": {"workers": 1},
     "current+worker/serial-lanes": {"workers": 1},
 }
 #: passes whose lane-shifted alternatives run one by one in this process (lanes_one_by_one)
 SERIAL_LANES = {"current+worker/serial-lanes"}
+#: passes on the path before the overlap (Verifier._fast = False); the other passes run the current path
+BEFORE = {"previous", "previous2", "before", "before+worker"}
 
 
 def lanes_one_by_one(verifier, query, match, t_match_query, settings):
@@ -101,6 +115,7 @@ class Pass:
 
         self.name = name
         self.ver = Verifier(**PASSES[name])
+        self.ver._fast = name not in BEFORE
         self.det = LoopDetector.from_checkpoint(
             args.checkpoint, verify=True, top_k=args.top_k, window=args.window, verifier=self.ver
         )
@@ -110,6 +125,8 @@ class Pass:
         self.cpu: list[float] = []
         self.loops: list[list] = []
         self.decisions: list[list] = []  # every candidate of every add(): match, fitness, pose bytes, reason
+        self.full: list[list] = []  # every candidate and proposal of every add(), every field, and the loops
+        self.proposals = 0
         self.lane_calls = 0
         self.serial_lanes = name in SERIAL_LANES
         self.regs = 0
@@ -117,21 +134,34 @@ class Pass:
         self.shared = None
         self._spent_now = spent_now  # the lane-shift timer (a module function) charges the active pass
 
+        depth: dict[str, int] = {}
+
         def timed(key, fn):
             def wrapped(*a, **k):
+                depth[key] = depth.get(key, 0) + 1  # a timed call inside another of the same part counts once
                 t0 = time.perf_counter()
                 try:
                     return fn(*a, **k)
                 finally:
-                    if self.counting:
+                    depth[key] -= 1
+                    if self.counting and depth[key] == 0:
                         self.spent[key] += time.perf_counter() - t0
 
             return wrapped
 
+        start_prepare = self.ver.prepare_async
+
+        def prepare_async(points):
+            # the scan's preparation as this process sees it: handing it over, then waiting for (or making) it
+            pending = start_prepare(points)
+            pending.result = timed("prepare", pending.result)
+            return pending
+
         # time the parts by wrapping the detector's collaborators (same calls, same order)
         self.det._describer = timed("describe", self.det._describer)
-        self.ver.prepare = timed("prepare", self.ver.prepare)
+        self.ver.prepare_async = timed("prepare", prepare_async)
         self.ver.register_many = timed("register", self.ver.register_many)
+        self.ver.register_many_with = timed("register", self.ver.register_many_with)
 
     def warm(self, points: np.ndarray) -> None:
         """Add a frame without searching (stored for later frames, nothing registered)."""
@@ -162,6 +192,24 @@ class Pass:
                 for c in self.det.last_candidates
             ]
         )
+        # the proposals too, and every field a decision sets (current / before must agree on all of them)
+        self.full.append(
+            [
+                (
+                    c.match,
+                    c.source,
+                    c.fitness,
+                    None if c.relative_pose is None else c.relative_pose.tobytes(),
+                    c.accepted,
+                    c.reason,
+                    c.alternative_fitness,
+                    c.confirmed_at,
+                )
+                for c in self.det.last_candidates + self.det.last_proposals
+            ]
+            + [("loop", c.query, c.match) for c in out]
+        )
+        self.proposals += len(self.det.last_proposals)
 
     def finish(self) -> dict:
         pool = self.ver.pool
@@ -176,6 +224,8 @@ class Pass:
             "spent": self.spent,
             "loops": self.loops,
             "decisions": self.decisions,
+            "full": self.full,
+            "proposals": self.proposals,
             "lane_calls": self.lane_calls,
             "regs": self.regs,
             "shared": self.shared,
@@ -331,6 +381,20 @@ def main() -> None:
             f"({w['lane_calls']} / {s['lane_calls']} calls); whole add() {s['wall'].sum() / w['wall'].sum():.2f}x "
             f"faster; candidates identical on {n - same_decisions(w['decisions'], s['decisions'])} of {n} adds"
         )
+    for new_name, old_name in (("current", "before"), ("current+worker", "before+worker")):
+        if new_name in res and old_name in res:
+            r, b = res[new_name], res[old_name]
+            n = len(r["wall"])
+            differ = same_decisions(r["full"], b["full"])
+            cb, cr = b["cpu"].sum() + b["worker_cpu"], r["cpu"].sum() + r["worker_cpu"]
+            print(
+                f"  {new_name} / {old_name} (overlapped path / the path before it): wall "
+                f"{1e3 * b['wall'].mean():.1f} -> {1e3 * r['wall'].mean():.1f} ms/add = "
+                f"{b['wall'].sum() / r['wall'].sum():.2f}x faster ({n / b['wall'].sum():.1f} -> "
+                f"{n / r['wall'].sum():.1f} scans/s), CPU {cb / cr:.2f}x less; every candidate and proposal "
+                f"(match, fitness, pose bits, reason, alternative fitness) and every loop identical on "
+                f"{n - differ} of {n} adds ({r['proposals']} proposals)"
+            )
     if "current" in res:
         for name, r in res.items():
             if name.startswith("current+"):

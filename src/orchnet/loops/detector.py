@@ -453,10 +453,16 @@ class LoopDetector:
         pts = check_points(points, frame)
         pose_m = _check_pose(pose, frame)
         stamp = _check_timestamp(timestamp, frame)
-        d = self._describer(pts, index=frame)
-        if not np.isfinite(d).all():
-            raise DataError(f"LoopDetector.add (frame {frame}): the model returned a non-finite descriptor")
-        prepared = self.verifier.prepare(pts) if self.verify else None
+        # with registration workers one of them prepares the scan while this process describes it
+        pending = self.verifier.prepare_async(pts) if self.verify else None
+        try:
+            d = self._describer(pts, index=frame)
+            if not np.isfinite(d).all():
+                raise DataError(f"LoopDetector.add (frame {frame}): the model returned a non-finite descriptor")
+            prepared = pending.result() if pending is not None else None
+        finally:
+            if pending is not None:
+                pending.cancel()
         if query:
             self._sync_index(self._n + self.window)
             cands = self._nearest(d, frame, self._n, self.top_k) if self._n else []
@@ -546,7 +552,65 @@ class LoopDetector:
                 )
         v = self.verifier
         thr = self.last_threshold if math.isfinite(self.last_threshold) else v.threshold
-        regs = v.register_many(query, [self._scans[c.match] for c in cands]) if cands else []
+
+        plans: dict[tuple[bytes, frozenset], list[tuple[int, np.ndarray]]] = {}
+
+        def odometry_plan(predicted: np.ndarray, exclude: set) -> list[tuple[int, np.ndarray]]:
+            # the stored frames nearest the position the odometry predicts, each with its seed T_match_query
+            # (worked out once per prediction and exclusion in this call)
+            key = (np.asarray(predicted, dtype=np.float64).tobytes(), frozenset(exclude))
+            if key not in plans:
+                plans[key] = nearest_frames(predicted, exclude)
+            return plans[key]
+
+        def nearest_frames(predicted: np.ndarray, exclude: set) -> list[tuple[int, np.ndarray]]:
+            if end <= 0:
+                return []
+            xyz = np.array([p[:3, 3] for p in self._poses[:end]])
+            gap = np.linalg.norm(xyz - predicted[:3, 3], axis=1)
+            gap[~np.isfinite(gap)] = np.inf
+            out: list[tuple[int, np.ndarray]] = []
+            for m in np.argsort(gap, kind="stable"):
+                if len(out) >= self.aliasing.odometry_proposals or not gap[m] <= self.aliasing.proposal_m:
+                    break
+                if int(m) in exclude or self._scans[m] is None:
+                    continue
+                out.append((int(m), np.linalg.inv(self._poses[m]) @ predicted))
+            return out
+
+        def expected_proposals() -> list[tuple[int, np.ndarray]]:
+            # the (frame, seed) registrations filt.step is about to ask propose() for, predicted from the
+            # filter's state as step reads it (AliasingFilter.step: odometry proposals, then the open
+            # sequence's frame); registered in the candidates' batch, so that a worker shares them. Only a
+            # request with the same frame and seed bits uses the result: a wrong guess costs its time, no more.
+            s, out = self.aliasing, []
+            exclude = {c.match for c in cands}
+            try:
+                if s.odometry_proposals > 0 and pose is not None and np.isfinite(pose).all():
+                    last = filt._last_pose
+                    step = 0.0 if last is None else float(np.linalg.norm(pose[:3, 3] - last[:3, 3]))
+                    ref = filt._reference(pose, filt._path + step)
+                    if ref is not None:
+                        out += odometry_plan(ref.predicted, exclude)
+                exclude |= {m for m, _ in out}
+                seq, seed = filt._sequence_frame(frame), filt._open_pose
+            except AttributeError:  # the filter's internals changed: nothing more is predicted
+                return out
+            if seq is not None and seed is not None and seq not in exclude and 0 <= seq < end:
+                if self._scans[seq] is not None:
+                    out.append((int(seq), np.asarray(seed, dtype=np.float64)))
+            return out
+
+        scans = [self._scans[c.match] for c in cands]
+        early: dict[tuple[int, bytes], tuple[float, np.ndarray]] = {}
+        planned = expected_proposals() if self.aliasing.enabled and v._fast and v.pool is not None else []
+        if planned:
+            regs, extra = v.register_many_with(query, scans, [(self._scans[m], t, True) for m, t in planned])
+            for (m, t), r in zip(planned, extra):
+                self._touch(m)
+                early[(m, np.asarray(t, dtype=np.float64).tobytes())] = r
+        else:
+            regs = v.register_many(query, scans) if cands else []
         for c, reg in zip(cands, regs):
             self._touch(c.match)
             c.fitness, c.relative_pose = reg.fitness, reg.relative_pose
@@ -568,7 +632,8 @@ class LoopDetector:
 
         def register(m: int, seed: np.ndarray) -> LoopCandidate:
             self._touch(m)
-            fit, rel = register_from(v, query, self._scans[m], seed, coarse=True)
+            done = early.pop((m, np.asarray(seed, dtype=np.float64).tobytes()), None)
+            fit, rel = done if done is not None else register_from(v, query, self._scans[m], seed, coarse=True)
             dist = float(np.linalg.norm(self._desc[m].astype(np.float64) - d.astype(np.float64)))
             c = LoopCandidate(frame, m, dist, fit, rel)
             c.reason = registration_reason(fit, float(np.linalg.norm(rel[:3, 3])), thr, v.max_translation)
@@ -583,19 +648,7 @@ class LoopDetector:
                 ok = frame is not None and 0 <= frame < end and self._scans[frame] is not None
                 return [register(int(frame), seed)] if ok and frame not in exclude else []
             # the stored frames nearest the position the odometry predicts, registered from that pose
-            if end <= 0:
-                return []
-            xyz = np.array([p[:3, 3] for p in self._poses[:end]])
-            gap = np.linalg.norm(xyz - predicted[:3, 3], axis=1)
-            gap[~np.isfinite(gap)] = np.inf
-            out: list[LoopCandidate] = []
-            for m in np.argsort(gap, kind="stable"):
-                if len(out) >= self.aliasing.odometry_proposals or not gap[m] <= self.aliasing.proposal_m:
-                    break
-                if int(m) in exclude or self._scans[m] is None:
-                    continue
-                out.append(register(int(m), np.linalg.inv(self._poses[m]) @ predicted))
-            return out
+            return [register(m, seed) for m, seed in odometry_plan(predicted, exclude)]
 
         out = filt.step(frame, pose, cands, alternatives, match_pose, propose, v.max_translation)
         self.last_proposals = cands[len(self.last_candidates) :]

@@ -53,6 +53,14 @@ is used through processes (orchnet.loops.workers): `register_many` (a query's ca
 share their registrations with them, with the same results as in-process; every prepared scan is pushed to
 them at once so they build its structures while the caller goes on. Not a setting of the results,
 so not in params(): a verifier built from saved params runs in-process until `workers` is set.
+
+Overlap (with workers): `prepare_async` hands a raw scan to a worker, which crops, grids and
+voxelises it (the same `prepare` code on the same points, so the same arrays) and builds its
+structures while the caller describes the scan; `register_many_with` registers a query's candidates
+and further seeded registrations (`refine` tasks, e.g. the frames the aliasing tests will propose)
+in one shared batch. Without workers both run in this process exactly as before (prepare after the
+caller's own work, one task after another). Neither changes a number: every result comes from the
+same code on the same inputs, whichever process ran it.
 """
 
 from __future__ import annotations
@@ -118,6 +126,36 @@ class PreparedScan:
     grid: np.ndarray
     _gicp: Any = field(default=None, repr=False, compare=False)
     key: int = field(default_factory=lambda: next(_keys), repr=False, compare=False)
+    #: the grid's unit Scan Context columns as query and as candidate (Verifier.seeds), built once
+    _columns: Any = field(default=None, repr=False, compare=False)
+
+
+class PendingScan:
+    """A scan being prepared (Verifier.prepare_async): `result()` the PreparedScan (raising prepare's DataError),
+    `cancel()` when it is no longer wanted (idempotent; a no-op after result())."""
+
+    def __init__(self, verifier: Verifier, points: np.ndarray, ticket: Any = None) -> None:
+        self._verifier, self._points, self._ticket = verifier, points, ticket
+        self._scan: PreparedScan | None = None
+
+    def result(self) -> PreparedScan:
+        """The prepared scan: the worker's (waiting for it) or, without one, prepared here now."""
+        if self._scan is None:
+            ticket, self._ticket = self._ticket, None
+            pool = self._verifier._pool
+            if ticket is not None and pool is not None:
+                self._scan = pool.prepared(ticket)  # None: the worker failed (the pool is closed)
+            if self._scan is None:
+                self._scan = self._verifier.prepare(self._points)
+            self._points = None
+        return self._scan
+
+    def cancel(self) -> None:
+        """Drop the scan (the worker's reply is still collected, so the pipe stays in step)."""
+        ticket, self._ticket, self._points = self._ticket, None, None
+        pool = self._verifier._pool
+        if ticket is not None and pool is not None:
+            pool.discard(ticket)
 
 
 @dataclass
@@ -208,6 +246,10 @@ class Verifier:
         #: extra registration processes (0: everything in this process); not a setting of the results
         self.workers, self.worker_cache = int(workers), int(worker_cache)
         self._pool: RegistrationPool | None = None
+        #: False: the path before the overlap (prepare_async prepares in-process after the caller's work,
+        #: register_many_with runs its refine tasks after the batch, seeds() re-derives the columns);
+        #: same results, kept for benchmarks/detector_speed.py
+        self._fast = True
         _small_gicp()
 
     def params(self) -> dict[str, Any]:
@@ -284,6 +326,13 @@ class Verifier:
             pool.push(scan)  # the workers build its structures while the caller goes on
         return scan
 
+    def prepare_async(self, points: np.ndarray) -> PendingScan:
+        """prepare(points), started now in a registration worker when there is one (see the module docstring);
+        without workers it runs at `result()`, in this process. The same PreparedScan either way."""
+        pool = self.pool if self._fast else None
+        ticket = pool.prepare(points) if pool is not None else None
+        return PendingScan(self, points, ticket)
+
     def from_stored(self, cloud: np.ndarray, grid: np.ndarray) -> PreparedScan:
         """A PreparedScan from arrays saved with a database."""
         return PreparedScan(cloud=np.asarray(cloud, dtype=np.float32), grid=np.asarray(grid, dtype=np.float32))
@@ -313,10 +362,23 @@ class Verifier:
     # ---- per pair ---------------------------------------------------------------------------
     def seeds(self, query: PreparedScan, match: PreparedScan) -> list[float]:
         """Initial yaws (radians, query in the match's frame): the Scan Context shift, then any even seeds."""
-        _, shift = self.sc.distance(query.grid, match.grid)
+        if self._fast:
+            # what ScanContext.distance computes, the unit columns of each grid derived once per scan
+            _, n = self.sc._match_columns(*self._columns_of(query)[0], *self._columns_of(match)[1])
+            shift = int(n[0, 0])
+        else:
+            _, shift = self.sc.distance(query.grid, match.grid)
         yaws = [2 * np.pi * shift / self.sc.sectors]
         yaws += [yaws[0] + 2 * np.pi * (k + 1) / (self.yaw_seeds + 1) for k in range(self.yaw_seeds)]
         return [float(np.mod(y + np.pi, 2 * np.pi) - np.pi) for y in yaws]
+
+    def _columns_of(self, scan: PreparedScan) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """((unit columns, mask) of the grid as a query, the same as a candidate), as ScanContext.distance
+        forms them."""
+        if scan._columns is None:
+            g = np.asarray(scan.grid)
+            scan._columns = (self.sc._columns(g[None]), self.sc._columns(g[None, None]))
+        return scan._columns
 
     def fitness(self, query: PreparedScan, match: PreparedScan, t_match_query: np.ndarray) -> float:
         """Share of the query's voxel centres within inlier_radius of the match's after applying T_match_query."""
@@ -396,6 +458,23 @@ class Verifier:
         if pool is None:
             return [self.register(query, m) for m in matches]
         return pool.run(self, query, [("register", m) for m in matches])
+
+    def register_many_with(
+        self,
+        query: PreparedScan,
+        matches: Sequence[PreparedScan],
+        refines: Sequence[tuple[PreparedScan, np.ndarray, bool]] = (),
+    ) -> tuple[list[Verification], list[tuple[float, np.ndarray]]]:
+        """(register_many(query, matches), [refine(query, match, init, coarse) for each of `refines`]), the two
+        lists run as one batch shared with the workers (see the module docstring); the same results."""
+        pool = self.pool
+        if pool is None or not self._fast or not refines:
+            regs = self.register_many(query, matches) if matches else []
+            return regs, [self.refine(query, m, t, coarse) for m, t, coarse in refines]
+        tasks = [("register", m) for m in matches]
+        tasks += [("refine", m, np.asarray(t, dtype=np.float64), bool(coarse)) for m, t, coarse in refines]
+        out = pool.run(self, query, tasks)
+        return out[: len(matches)], out[len(matches) :]
 
     def refine_many(
         self, query: PreparedScan, match: PreparedScan, inits: Sequence[np.ndarray], coarse: bool = False

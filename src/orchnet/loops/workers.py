@@ -16,6 +16,12 @@ runs the same Verifier code on the same float32 arrays, so the results equal the
 exactly, whoever computed them. Tasks a worker took but could not finish (it died) are run by the
 caller; the pool is then closed and later calls run in-process.
 
+`prepare(points)` hands a raw scan to the first worker, which runs Verifier.prepare on it (the same
+code on the same points: the same voxel centres and grid), replies with the arrays and builds the
+scan's structures at once; `prepared(ticket)` collects the reply (re-raising prepare's DataError),
+so the caller can describe the scan meanwhile. The caller names the scan (its key), so it is cached
+in that worker from then on; any further worker gets it pushed.
+
 Shutdown: `close()`, a `with` block, or at interpreter exit (atexit); workers are daemonic, ignore
 Ctrl-C (the caller gets KeyboardInterrupt, and the pool closes itself when one interrupts `run`) and
 exit when the caller's end of their pipe closes, so no worker outlives the caller.
@@ -35,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from orchnet.errors import ConfigError
+from orchnet.errors import ConfigError, DataError
 
 if TYPE_CHECKING:
     from orchnet.loops.verify import PreparedScan, Verification, Verifier
@@ -88,6 +94,20 @@ def _worker(conn: Any, counter: Any, params: dict[str, Any]) -> None:
             scans.pop(key, None)
         for key, cloud, grid in new:
             scans[key] = PreparedScan(cloud=cloud, grid=grid, key=key)
+        if kind == "prepare":
+            key, points = msg[3], msg[4]
+            try:
+                prepared = verifier.prepare(points)
+            except DataError as exc:
+                conn.send(("data_error", str(exc), None))
+                continue
+            except Exception as exc:  # reported; the caller prepares the scan itself
+                conn.send(("error", f"{type(exc).__name__}: {exc}", None))
+                continue
+            scans[key] = PreparedScan(cloud=prepared.cloud, grid=prepared.grid, key=key)
+            conn.send(("ok", "", (prepared.cloud, prepared.grid)))
+            verifier._gicp_of(scans[key])  # built now, while the caller describes the scan
+            continue
         if kind == "push":
             for key, _, _ in new:
                 verifier._gicp_of(scans[key])  # built now, while the caller is busy elsewhere
@@ -114,6 +134,8 @@ class _Worker:
         self.proc.start()
         child.close()
         self.held: OrderedDict[int, None] = OrderedDict()
+        #: keys of the scans this worker was asked to prepare whose reply is not read yet, oldest first
+        self.preparing: list[int] = []
 
 
 class RegistrationPool:
@@ -140,6 +162,8 @@ class RegistrationPool:
         #: tasks run by the workers (the rest by the caller), over every run() so far
         self.worker_tasks = 0
         self.caller_tasks = 0
+        #: the replies to prepare() read so far and not yet collected by prepared()/discard(), by key
+        self._replies: dict[int, tuple] = {}
         _live.add(self)
 
     @property
@@ -157,10 +181,79 @@ class RegistrationPool:
             else:
                 w.held[s.key] = None
                 new.append((s.key, s.cloud, s.grid))
+        return self._drops(w, len(scans)), new
+
+    def _drops(self, w: _Worker, keep: int) -> list[int]:
+        """The least recently used keys the worker drops to hold at most max(cache, keep) scans (mirror updated)."""
         drop = []
-        while len(w.held) > max(self.cache, len(scans)):
+        while len(w.held) > max(self.cache, keep):
             drop.append(w.held.popitem(last=False)[0])
-        return drop, new
+        return drop
+
+    def prepare(self, points: np.ndarray) -> tuple[_Worker, int] | None:
+        """Start Verifier.prepare(points) in the first worker (see the module docstring): a ticket for
+        prepared() or discard(), or None when the worker is gone (the caller then prepares the scan itself)."""
+        from orchnet.loops.verify import _keys
+
+        if not self.alive:
+            return None
+        w, key = self._workers[0], next(_keys)
+        pts = np.ascontiguousarray(np.asarray(points)[:, :3])
+        w.held[key] = None
+        drop = self._drops(w, 1)
+        try:
+            w.conn.send(("prepare", drop, [], key, pts))
+        except OSError:
+            warnings.warn("registration worker: the worker exited; running in-process from now on", stacklevel=3)
+            self.close()
+            return None
+        w.preparing.append(key)
+        return w, key
+
+    def _read_prepared(self, w: _Worker) -> None:
+        """Read the worker's outstanding prepare() replies (they precede any other reply on its pipe)."""
+        while w.preparing:
+            key = w.preparing.pop(0)
+            try:
+                self._replies[key] = w.conn.recv()
+            except (EOFError, OSError):
+                self._replies[key] = ("error", "the worker exited", None)
+
+    def prepared(self, ticket: tuple[_Worker, int]) -> PreparedScan | None:
+        """The PreparedScan of a prepare() ticket (the caller's key; pushed to any other worker); DataError
+        as prepare raises it; None when the worker failed (the pool is closed, the caller prepares it)."""
+        from orchnet.loops.verify import PreparedScan
+
+        w, key = ticket
+        if not self.alive:
+            return None
+        if key not in self._replies:
+            self._read_prepared(w)
+        status, message, arrays = self._replies.pop(key, ("error", "no reply", None))
+        if status == "data_error":
+            w.held.pop(key, None)
+            raise DataError(message)
+        if status != "ok":
+            warnings.warn(f"registration worker: {message}; running in-process from now on", stacklevel=3)
+            self.close()
+            return None
+        scan = PreparedScan(cloud=arrays[0], grid=arrays[1], key=key)
+        for other in self._workers[1:]:
+            drop, new = self._payload(other, [scan])
+            try:
+                other.conn.send(("push", drop, new))
+            except OSError:
+                warnings.warn("registration worker: the worker exited; running in-process from now on", stacklevel=3)
+                self.close()
+                break
+        return scan
+
+    def discard(self, ticket: tuple[_Worker, int]) -> None:
+        """Forget a prepare() ticket (its reply is read, so the pipe stays in step; the worker's copy ages out)."""
+        w, key = ticket
+        if key not in self._replies and self._workers:
+            self._read_prepared(w)
+        self._replies.pop(key, None)
 
     def push(self, scan: PreparedScan) -> None:
         """Send a freshly prepared scan to every worker, which builds its structures at once (no reply)."""
@@ -196,6 +289,7 @@ class RegistrationPool:
                 results[i] = run_task(verifier, query, tasks[i], lambda s: s)
             self.caller_tasks += len(results)
             for w in sent:
+                self._read_prepared(w)
                 try:
                     status, message, done = w.conn.recv()
                 except (EOFError, OSError):
@@ -221,6 +315,7 @@ class RegistrationPool:
         total = 0.0
         for w in self._workers:
             w.conn.send(("cpu",))
+            self._read_prepared(w)
             total += float(w.conn.recv())
         return total
 
