@@ -388,6 +388,13 @@ class LoopDetector:
             grown[: self._n] = self._desc[: self._n]
             self._desc = grown
         self._desc[self._n] = d
+        # the stored positions as one array (the odometry proposals' nearest-frame search reads it every add)
+        xyz = getattr(self, "_xyz", None)
+        if xyz is None or self._n == len(xyz):
+            grown = np.empty((max(1024, 2 * self._n), 3), dtype=np.float64)
+            grown[: self._n] = np.array([p[:3, 3] for p in self._poses]).reshape(-1, 3) if xyz is None else xyz
+            self._xyz = grown
+        self._xyz[self._n] = pose[:3, 3]
         self._poses.append(pose)
         self._stamps.append(stamp)
         self._scans.append(scan)
@@ -566,7 +573,7 @@ class LoopDetector:
         def nearest_frames(predicted: np.ndarray, exclude: set) -> list[tuple[int, np.ndarray]]:
             if end <= 0:
                 return []
-            xyz = np.array([p[:3, 3] for p in self._poses[:end]])
+            xyz = self._xyz[:end]
             gap = np.linalg.norm(xyz - predicted[:3, 3], axis=1)
             gap[~np.isfinite(gap)] = np.inf
             out: list[tuple[int, np.ndarray]] = []
