@@ -122,3 +122,36 @@ def test_worker_prepares_the_same_scan_and_reports_bad_scans(scans):
             np.testing.assert_array_equal(g.relative_pose, w.relative_pose)
         assert pooled.pool is not None and pooled.pool.alive and pooled.pool.cpu_seconds() > 0
     assert Verifier().prepare_async(scans.scan(3)).result().cloud.shape == local.prepare(scans.scan(3)).cloud.shape
+
+
+def test_ground_removal_matches_a_per_cell_loop(rng):
+    """remove_ground keeps the points more than `height` above their cell's lowest point (a plain loop over the
+    cells as the reference), negative coordinates and one-point cells included."""
+    from orchnet.loops.verify import remove_ground
+
+    pts = np.c_[rng.uniform(-31, 29, size=(3000, 2)), rng.normal(0, 0.6, 3000)]
+    pts[:5, :2] = [[-40.0, 3.0], [35.0, -35.0], [0.0, 0.0], [1.999, 2.0], [-2.0, -0.001]]
+    lowest: dict[tuple[int, int], float] = {}
+    for x, y, z in pts:
+        cell = (int(np.floor(x / 2.0)), int(np.floor(y / 2.0)))
+        lowest[cell] = min(lowest.get(cell, np.inf), z)
+    keep = [z > lowest[(int(np.floor(x / 2.0)), int(np.floor(y / 2.0)))] + 0.3 for x, y, z in pts]
+    np.testing.assert_array_equal(remove_ground(pts, 2.0, 0.3), pts[np.array(keep)])
+
+
+def test_a_dead_worker_leaves_the_scan_to_this_process(scans):
+    """The worker killed before (or while) it prepares a scan: a warning, the same scan made here, and the pool
+    closed (in-process from then on)."""
+    from orchnet.loops.verify import Verifier
+
+    local = Verifier()
+    with Verifier(workers=1) as pooled:
+        pooled.prepare_async(scans.scan(1)).result()  # the worker is up
+        proc = pooled.pool._workers[0].proc
+        proc.kill()
+        proc.join(5)
+        with pytest.warns(UserWarning, match="registration worker"):
+            got = pooled.prepare_async(scans.scan(9)).result()
+        np.testing.assert_array_equal(got.cloud, local.prepare(scans.scan(9)).cloud)
+        assert pooled.pool is None
+        np.testing.assert_array_equal(pooled.prepare_async(scans.scan(9)).result().grid, got.grid)

@@ -213,11 +213,14 @@ class RegistrationPool:
     def _read_prepared(self, w: _Worker) -> None:
         """Read the worker's outstanding prepare() replies (they precede any other reply on its pipe)."""
         while w.preparing:
-            key = w.preparing.pop(0)
             try:
-                self._replies[key] = w.conn.recv()
+                reply = w.conn.recv()
             except (EOFError, OSError):
-                self._replies[key] = ("error", "the worker exited", None)
+                reply = ("error", "the worker exited", None)
+            except BaseException:
+                self.close()  # interrupted mid-reply: the pipe is out of step; a clean pool is a new one
+                raise
+            self._replies[w.preparing.pop(0)] = reply
 
     def prepared(self, ticket: tuple[_Worker, int]) -> PreparedScan | None:
         """The PreparedScan of a prepare() ticket (the caller's key; pushed to any other worker); DataError
