@@ -11,7 +11,8 @@ LoopDetector(verify=True, top_k=5), once per pass, in the same process on the sa
   previous2        the same with small_gicp's num_threads=2 (the earlier way to use a second core)
   before           the current settings on the path before the overlap (Verifier._fast = False: the scan
                    prepared in this process after describing it, the aliasing tests' proposals registered
-                   one by one after the candidates, Scan Context columns re-derived per pair), one process
+                   one by one after the candidates, Scan Context columns re-derived per pair; the ground
+                   removal of then, remove_ground_rows), one process
   before+worker    the same with one registration worker process
   current          the current Verifier, one process
   current+worker   the current Verifier with one registration worker process (Verifier(workers=1))
@@ -82,6 +83,17 @@ def lanes_one_by_one(verifier, query, match, t_match_query, settings):
         ref, fit = aliasing.shared_fitness(verifier, query, match, t_match_query, t)
         out.append(aliasing.Alternative(fitness=fit, relative_pose=t, label=label, reference=ref))
     return out
+
+
+def remove_ground_rows(points: np.ndarray, cell: float = 2.0, height: float = 0.3) -> np.ndarray:
+    """verify.remove_ground as it was before the overlap (the cells' minimum over (N, 2) rows, ten times slower
+    than per column; the same points), used by the BEFORE passes."""
+    ij = np.floor(points[:, :2] / cell).astype(np.int64)
+    ij -= ij.min(axis=0)
+    key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
+    zmin = np.full(int(key.max()) + 1, np.inf)
+    np.minimum.at(zmin, key, points[:, 2])
+    return points[points[:, 2] > zmin[key] + height]
 
 
 def cpu_model() -> str:
@@ -163,11 +175,23 @@ class Pass:
         self.ver.register_many = timed("register", self.ver.register_many)
         self.ver.register_many_with = timed("register", self.ver.register_many_with)
 
+    def _add(self, points: np.ndarray) -> list:
+        """det.add, with the ground removal of before the overlap on the BEFORE passes (they prepare here)."""
+        from orchnet.loops import verify
+
+        current = verify.remove_ground
+        if self.name in BEFORE:
+            verify.remove_ground = remove_ground_rows
+        try:
+            return self.det.add(points)
+        finally:
+            verify.remove_ground = current
+
     def warm(self, points: np.ndarray) -> None:
         """Add a frame without searching (stored for later frames, nothing registered)."""
         self.det.search = lambda d, frame: []
         try:
-            self.det.add(points)
+            self._add(points)
         finally:
             del self.det.search
 
@@ -181,7 +205,7 @@ class Pass:
     def add(self, points: np.ndarray) -> None:
         self._spent_now["pass"] = self
         t0, c0 = time.perf_counter(), time.process_time()
-        out = self.det.add(points)
+        out = self._add(points)
         self.wall.append(time.perf_counter() - t0)
         self.cpu.append(time.process_time() - c0)
         self.regs += len(self.det.last_candidates)
