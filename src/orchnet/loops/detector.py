@@ -601,7 +601,7 @@ class LoopDetector:
                         out += odometry_plan(ref.predicted, exclude)
                 exclude |= {m for m, _ in out}
                 seq, seed = filt._sequence_frame(frame), filt._open_pose
-            except AttributeError:  # the filter's internals changed: nothing more is predicted
+            except (AttributeError, TypeError, ValueError):  # the filter's internals changed: nothing more predicted
                 return out
             if seq is not None and seed is not None and seq not in exclude and 0 <= seq < end:
                 if self._scans[seq] is not None:
