@@ -445,6 +445,27 @@ BLOCKS: dict[str, tuple[str, Callable[[Path], str]]] = {
 }
 
 
+def crop_block(folder: Path) -> str:
+    """docs/training.md's crop-ablation block: FOLDER/crop_table.md (scripts/crop_ablation.py) and its crops."""
+    table = folder / "crop_table.md"
+    if not table.is_file():
+        raise SystemExit(f"{table}: no crop table (run scripts/crop_ablation.py ... --out {folder} first)")
+    body = table.read_text().strip()
+    rows = [line for line in body.splitlines() if line.startswith("| pointnet")]
+    if not rows:
+        raise SystemExit(f"{table}: expected rows of learned methods ('| pointnet + ...'), found none")
+    crops = []
+    for line in rows:
+        crop = line.split("|")[2].strip()
+        if crop not in crops:
+            crops.append(crop)
+    return (
+        body
+        + f"\n\nCrops: {', '.join(crops)} (copied from {folder.name}/crop_table.md by `python scripts/docs_tables.py "
+        + "--crop OUT`, OUT the `scripts/crop_ablation.py --out` folder).\n"
+    )
+
+
 def replace_block(text: str, name: str, body: str) -> str:
     """`text` with the block NAME's body replaced; SystemExit if the markers are missing."""
     pattern = re.compile(
@@ -491,8 +512,12 @@ def main() -> None:
     )
     ap.add_argument("--demo", type=Path, help="an `orchnet demo` run folder: rewrite the README's demo-quick block")
     ap.add_argument("--localize", type=Path, help="folder of `orchnet localize --json` outputs: docs/localize.md block")
+    ap.add_argument("--crop", type=Path, help="a scripts/crop_ablation.py --out folder: docs/training.md crop block")
     args = ap.parse_args()
     stale = []
+    if args.crop:
+        rewrite_block("docs/training.md", "crop-ablation", crop_block(args.crop))
+        return
     if args.localize:
         rewrite_block("docs/localize.md", "localize-v3", localize_block(args.localize))
         return

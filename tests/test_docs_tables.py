@@ -183,3 +183,20 @@ def test_localize_block_has_a_column_per_filter_from_the_json(docs_tables, tmp_p
     assert "| largest jump from a localised estimate | – | 1.00 m | 3.25 m |" in lines
     assert "| final error | 50.00 m | 40.00 m | 0.05 m |" in lines
     assert any("3 of 40 registrations" in ln for ln in lines)
+
+
+def test_crop_block_copies_the_table_and_names_its_crops(docs_tables, tmp_path):
+    table = (
+        "| method | crop | same season R@1 % (seeds) |\n|---|---|---|\n"
+        "| pointnet + gem | 15 m | 30.3 ± 6.6 (3) |\n| pointnet + gem | whole scan | 36.3 ± 3.4 (3) |\n"
+        "| none + scancontext-80m | - | 68.2 (1) |\n"
+    )
+    (tmp_path / "crop_table.md").write_text(table)
+    body = docs_tables.crop_block(tmp_path)
+    assert body.startswith(table.strip())
+    assert "Crops: 15 m, whole scan (" in body
+    with pytest.raises(SystemExit, match="no crop table"):
+        docs_tables.crop_block(tmp_path / "missing")
+    (tmp_path / "crop_table.md").write_text("| method | crop |\n|---|---|\n")
+    with pytest.raises(SystemExit, match="found none"):
+        docs_tables.crop_block(tmp_path)
