@@ -196,3 +196,44 @@ def test_database_with_odometry_refused_without_finite_dataset_poses(
     )
     saved = np.load(tmp_path / "db-d" / "poses.npy")
     assert np.isnan(saved[4]).all() and np.isfinite(np.delete(saved, 4, axis=0)).all()
+
+
+def test_pose_drift_follows_the_streamed_poses_through_the_cli(placed, tiny_checkpoint, tmp_path):
+    """GNSS poses (a simulated run) get no drift, wheel odometry the default; --pose-drift overrides; bad: exit 2."""
+    import json
+    import subprocess
+    import sys
+
+    from orchnet.loops.aliasing import AliasingSettings
+
+    exe = Path(sys.executable).parent / "orchnet"
+
+    def detect(*extra: str, data: Path = placed) -> subprocess.CompletedProcess:
+        out = tmp_path / f"loops-{len(list(tmp_path.iterdir()))}.csv"
+        args = ["detect", "--checkpoint", tiny_checkpoint, "--dataset", data, "--out", out, "--verify"]
+        return subprocess.run(
+            [str(exe), *map(str, args), "--max-frames", "3", "--json", "--no-progress", *extra],
+            capture_output=True,
+            text=True,
+        )
+
+    def drift(*extra: str, data: Path = placed) -> float:
+        r = detect(*extra, data=data)
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout)["aliasing"]["odometry_drift"]
+
+    default = AliasingSettings().odometry_drift
+    assert default > 0
+    assert drift() == 0.0  # the simulated run's poses are RTK fixes
+    assert drift("--odometry", "wheel") == default
+    assert drift("--pose-drift", "0.01") == 0.01
+    # the same run, its meta.yaml no longer saying where the poses come from
+    other = copy_dataset(placed, tmp_path / "unknown")
+    meta = (other / "meta.yaml").read_text().replace("source: orchnet-sim", "source: elsewhere")
+    (other / "meta.yaml").write_text(meta)
+    assert drift(data=other) == default
+    (other / "meta.yaml").write_text(meta + "poses: gnss\n")
+    assert drift(data=other) == 0.0
+    for bad in ("-0.1", "nan", "2"):
+        r = detect("--pose-drift", bad)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith("error: --pose-drift"), r.stderr

@@ -390,7 +390,8 @@ def test_lane_shifted_registration_wins_in_look_alike_lanes(verifier):
 
     world = _orchard(periodic=True)
     q, m = verifier.prepare(_scan(world, 0.0, 0.0)), verifier.prepare(_scan(world, 0.0, SPACING))
-    settings = AliasingSettings(sequence_length=0)
+    # the rows repeat along x too (identical trees every 1.5 m): only the lane test is looked at here
+    settings = AliasingSettings(sequence_length=0, row_shifts_m=())
     aliased = np.eye(4)  # what a registration that locked onto the look-alike lane returns
     fit_aliased = verifier.fitness(q, m, aliased)
     alts = {a.label: a for a in lane_alternatives(verifier, q, m, aliased, settings)}
@@ -412,6 +413,64 @@ def test_distinct_place_passes_uniqueness(verifier):
     assert v.accepted and np.linalg.norm(v.relative_pose[:2, 3] - [0.4, 0.0]) < 0.3
     alts = lane_alternatives(verifier, q, m, v.relative_pose, _filter().settings)
     assert max(a.fitness for a in alts) < v.fitness - 0.2
+
+
+def test_row_shift_seeds_move_along_the_lane():
+    from orchnet.loops.aliasing import row_shift_seeds
+
+    t = _shift(0.5, -0.2)
+    t[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # the query turned 90 degrees
+    seeds = dict(row_shift_seeds(t, (3.0, 6.5)))
+    assert list(seeds) == ["row+3m", "row-3m", "row+6.5m", "row-6.5m"]
+    for label, d in (("row+3m", 3.0), ("row-3m", -3.0), ("row-6.5m", -6.5)):
+        # the shift is along the match scan's x axis, whatever the query's heading
+        np.testing.assert_allclose(seeds[label][:3, 3], [0.5 + d, -0.2, 0.0], atol=1e-12)
+        np.testing.assert_allclose(seeds[label][:3, :3], t[:3, :3], atol=1e-12)
+    assert row_shift_seeds(t, ()) == []
+
+
+def test_row_shift_settings_validate_and_round_trip():
+    from orchnet.loops.aliasing import AliasingSettings
+
+    assert AliasingSettings().row_shifts_m == (3.0, 6.0)
+    s = AliasingSettings(row_shifts_m=[2, 4.5])
+    assert s.row_shifts_m == (2.0, 4.5) and AliasingSettings.from_dict(json.loads(json.dumps(s.to_dict()))) == s
+    for bad in ([0.0], [-3.0], ["3"], 3.0):
+        with pytest.raises(ConfigError, match="row_shifts_m"):
+            AliasingSettings(row_shifts_m=bad)
+
+
+def test_row_shifted_registration_rejects_a_uniform_row(verifier):
+    """Identical trees every 1.5 m: a pose 3 or 6 m along the row explains the query as well, so no loop."""
+    from orchnet.loops.aliasing import AliasingFilter, AliasingSettings, lane_alternatives
+
+    world = _orchard(periodic=True)
+    q, m = verifier.prepare(_scan(world, 0.0, 0.0)), verifier.prepare(_scan(world, 0.0, 0.0))
+    settings = AliasingSettings(sequence_length=0, lane_shifts=())  # the along-row seeds alone
+    t = np.eye(4)
+    alts = {a.label: a for a in lane_alternatives(verifier, q, m, t, settings)}
+    assert sorted(alts) == ["row+3m", "row+6m", "row-3m", "row-6m"]
+    # each stays near its own seed (a period of the row away), at the same fitness as the truth
+    np.testing.assert_allclose(alts["row+3m"].relative_pose[:2, 3], [3.0, 0.0], atol=0.3)
+    assert min(a.fitness for a in alts.values()) > alts["row+3m"].reference - settings.margin
+    c = _cand(5, 0, verifier.fitness(q, m, t), t)
+    assert AliasingFilter(settings).step(5, None, [c], lambda _: list(alts.values()), _no_pose) == []
+    assert c.reason.startswith("ambiguous: row")
+    # with the along-row seeds off the same candidate is accepted
+    c = _cand(5, 0, verifier.fitness(q, m, t), t)
+    off = settings.replace(row_shifts_m=[])
+    assert AliasingFilter(off).step(5, None, [c], lambda _: lane_alternatives(verifier, q, m, t, off), _no_pose) == [c]
+
+
+def test_pose_drift_of_gnss_poses():
+    from orchnet.loops.aliasing import pose_drift_of
+
+    assert pose_drift_of({"poses": "GNSS"}) == 0.0
+    assert pose_drift_of({"source": "orchnet-sim", "sim": {"rtk_noise_m": 0.015}}) == 0.0
+    # a simulated run without the GNSS model, a dataset that says nothing, odometry poses: no rule
+    assert pose_drift_of({"source": "orchnet-sim", "sim": {}}) is None
+    assert pose_drift_of({"source": "kitti"}) is None and pose_drift_of({"poses": "odometry"}) is None
+    assert pose_drift_of(None) is None
 
 
 def _lanes_one_by_one(verifier, q, m, t, settings):
@@ -441,7 +500,7 @@ def test_lane_alternatives_batched_equal_one_by_one_with_and_without_workers(ver
 
     world = _orchard(periodic=True)
     q, m = verifier.prepare(_scan(world, 0.3, 0.0)), verifier.prepare(_scan(world, 0.0, SPACING))
-    settings = AliasingSettings(sequence_length=0)
+    settings = AliasingSettings(sequence_length=0, row_shifts_m=())  # the lane seeds (row seeds: below)
     t = verifier.register(q, m).relative_pose
     want = _lanes_one_by_one(verifier, q, m, t, settings)
     assert [w[0] for w in want] == ["lane+1", "lane-1", "lane+2", "lane-2"]

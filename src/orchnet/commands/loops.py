@@ -283,6 +283,13 @@ def register(app: typer.Typer) -> None:
             "the queries' odometry may lie in its own frame (the map-to-odometry offset comes from the accepted "
             "loops). --database saves the dataset's poses.",
         ),
+        pose_drift: Optional[float] = typer.Option(
+            None,
+            "--pose-drift",
+            help="With --verify: how far the poses the odometry rules get may drift, as a share of the path "
+            "driven (default: 0 for a dataset's own GNSS poses, meta.yaml 'poses: gnss' or a simulated run; "
+            "else 0.02).",
+        ),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
         progress: bool = progress_option(),
     ) -> None:
@@ -310,7 +317,11 @@ def register(app: typer.Typer) -> None:
             )
         if odometry not in ODOMETRY_CHOICES:
             raise ConfigError(f"--odometry {odometry}: expected one of {', '.join(ODOMETRY_CHOICES)}")
+        if pose_drift is not None and not (np.isfinite(pose_drift) and 0 <= pose_drift <= 1):
+            raise ConfigError(f"--pose-drift {pose_drift}: expected a share of the path in [0, 1]")
         alias_flags = {"margin": margin, "sequence_length": sequence_length, "row_spacing": row_spacing}
+        if pose_drift is not None:
+            alias_flags["odometry_drift"] = float(pose_drift)
         alias_flags = {k: v for k, v in alias_flags.items() if v is not None}
         if no_aliasing:
             alias_flags["enabled"] = False
@@ -414,7 +425,7 @@ def _detect(
 
         given = {"threshold": threshold, "relative_threshold": relative_threshold}
         verifier = Verifier(workers=workers, **{k: v for k, v in given.items() if v is not None})
-    from orchnet.loops.aliasing import AliasingSettings, row_spacing_of
+    from orchnet.loops.aliasing import AliasingSettings, pose_drift_of, row_spacing_of
 
     seq = load_sequence(dataset, format=format)
     odo_poses = detect_poses(seq, odometry)  # a bad wheel file fails here, before any work or output
@@ -435,6 +446,11 @@ def _detect(
     flags = dict(alias_flags or {})
     if "row_spacing" not in flags:
         flags["row_spacing"] = row_spacing_of(seq.meta) or AliasingSettings().row_spacing
+    if "odometry_drift" not in flags:
+        # the drift is the streamed poses' own (a --map database may have been saved from GNSS poses):
+        # GNSS poses do not drift with the path, an odometry does
+        gnss = pose_drift_of(seq.meta) if odometry == "dataset" else None
+        flags["odometry_drift"] = AliasingSettings().odometry_drift if gnss is None else gnss
     if map_db is not None:
         det = LoopDetector.load(map_db, checkpoint, index=index, verify=True if verify else None, top_k=top_k)
         if verify and threshold is not None and det.verifier is not None:
@@ -480,6 +496,9 @@ def _detect(
     with guarded_output_file(out, overwrite=overwrite) as tmp:
         tmp.write_text(loops_csv(accepted))
     if database is not None:
+        # the drift belongs to the poses a run streams, and a later --map run sets its own: the map keeps
+        # the default, so it does not depend on --odometry
+        det.set_aliasing(det.aliasing.replace(odometry_drift=AliasingSettings().odometry_drift))
         det.save(database, overwrite=overwrite, lock=False, poses=db_poses)
     part = seq.subset(np.arange(n)) if n < len(seq) else seq
     if map_db is None:

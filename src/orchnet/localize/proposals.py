@@ -179,10 +179,11 @@ class VerifiedProposer:
         if self.db_poses.shape != (len(base.db), 4, 4):
             raise DataError(f"database poses: expected shape ({len(base.db)}, 4, 4), got {self.db_poses.shape}")
         self.db_scans, self.query_scans = db_scans, query_scans
+        # no along-row seeds by default: localisation has not been measured with them (LocalizeConfig.loop_row_shifts_m)
         if aliasing is None:
-            aliasing = AliasingSettings(sequence_length=0)
+            aliasing = AliasingSettings(sequence_length=0, row_shifts_m=())
         elif isinstance(aliasing, bool):
-            aliasing = AliasingSettings(enabled=aliasing, sequence_length=0)
+            aliasing = AliasingSettings(enabled=aliasing, sequence_length=0, row_shifts_m=())
         elif isinstance(aliasing, dict):
             aliasing = AliasingSettings.from_dict(aliasing)
         self.aliasing: AliasingSettings = aliasing

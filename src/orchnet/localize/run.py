@@ -227,6 +227,7 @@ def proposal_aliasing(cfg: LocalizeConfig, row_spacing: float):
         enabled=unique or bool(cfg.loop_odometry_check),
         row_spacing=float(row_spacing),
         lane_shifts=tuple(cfg.loop_lane_shifts) if unique else (),
+        row_shifts_m=tuple(cfg.loop_row_shifts_m) if unique else (),
         margin=float(cfg.loop_unique_margin) if unique else 0.0,
         odometry=bool(cfg.loop_odometry_check),
         sequence_length=0,

@@ -7,7 +7,11 @@ a verified candidate is trusted only after three tests, in this order (each can 
    query by `margin` in fitness. The alternatives are (a) the same match scan registered from
    seeds shifted by +-1 and +-2 row spacings across the lane (the match scan's y axis; the fine
    stage only, so each stays near its lane hypothesis), unless it converges back to within
-   `same_pose_m` of the candidate's pose, and (b) the other candidates of the top-k list that
+   `same_pose_m` of the candidate's pose, (b) the same match registered from seeds shifted by
+   each of `row_shifts_m` forwards and backwards along the lane (the match scan's x axis): a
+   cross-season registration in a uniform canopy wall can slide metres along the row at a high
+   fitness, and then it tells nothing about where along the row the query is, and (c) the other
+   candidates of the top-k list that
    place the query somewhere else (more than half a row spacing away when the database frames
    have poses; more than `same_place_frames` frames apart in the database otherwise).
 2. **odometry consistency** (only when add() gets poses): every unique candidate implies an offset
@@ -93,6 +97,24 @@ def row_spacing_of(meta: Mapping[str, Any] | None) -> float | None:
     return v if math.isfinite(v) and v > 0 else None
 
 
+def pose_drift_of(meta: Mapping[str, Any] | None) -> float | None:
+    """`odometry_drift` for a dataset's own poses: 0.0 when they are GNSS fixes, else None (the default).
+
+    A GNSS position's error is bounded (an RTK fix within centimetres, a float episode within tens of
+    centimetres) and does not grow with the distance driven, unlike an odometry's. A dataset says so
+    with `poses: gnss` in its meta.yaml; an orchnet-simulated run writes its poses as RTK fixes with
+    float episodes (sim.rtk_noise_m, sim.gnss_float_*), so it is GNSS too.
+    """
+    if not isinstance(meta, Mapping):
+        return None
+    if str(meta.get("poses", "")).lower() == "gnss":
+        return 0.0
+    sim = meta.get("sim")
+    if meta.get("source") == "orchnet-sim" and isinstance(sim, Mapping) and "rtk_noise_m" in sim:
+        return 0.0
+    return None
+
+
 def _whole(v: Any, low: int) -> bool:
     return not isinstance(v, bool) and isinstance(v, (int, np.integer)) and v >= low
 
@@ -109,6 +131,7 @@ class AliasingSettings:
     enabled: bool = True
     row_spacing: float = DEFAULT_ROW_SPACING
     lane_shifts: tuple[int, ...] = (1, 2)
+    row_shifts_m: tuple[float, ...] = (3.0, 6.0)
     margin: float = 0.05
     same_pose_m: float = 1.0
     same_place_frames: int = 10
@@ -135,6 +158,11 @@ class AliasingSettings:
                 isinstance(self.lane_shifts, (tuple, list)) and all(_whole(s, 1) for s in self.lane_shifts),
                 "a list of whole numbers of row spacings >= 1",
             ),
+            "row_shifts_m": (
+                isinstance(self.row_shifts_m, (tuple, list))
+                and all(_real(d, 0.0, strict=True) for d in self.row_shifts_m),
+                "a list of along-row shifts in metres, each > 0 (empty: off)",
+            ),
             "margin": (_real(self.margin, 0.0) and self.margin <= 1.0, "a fitness margin in [0, 1]"),
             "same_pose_m": (_real(self.same_pose_m, 0.0, strict=True), "metres > 0"),
             "same_place_frames": (_whole(self.same_place_frames, 0), "a whole number of frames >= 0"),
@@ -160,11 +188,13 @@ class AliasingSettings:
             if not ok:
                 raise ConfigError(f"aliasing setting {key}={getattr(self, key)!r}: expected {expected}")
         object.__setattr__(self, "lane_shifts", tuple(int(s) for s in self.lane_shifts))
+        object.__setattr__(self, "row_shifts_m", tuple(float(d) for d in self.row_shifts_m))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (saved in detector.json under "aliasing")."""
         d = asdict(self)
         d["lane_shifts"] = list(self.lane_shifts)
+        d["row_shifts_m"] = list(self.row_shifts_m)
         return d
 
     @classmethod
@@ -177,8 +207,9 @@ class AliasingSettings:
         if unknown:
             raise ConfigError(f"{source}: unknown aliasing setting '{unknown[0]}' (expected one of {sorted(known)})")
         kw = dict(data)
-        if isinstance(kw.get("lane_shifts"), list):
-            kw["lane_shifts"] = tuple(kw["lane_shifts"])
+        for key in ("lane_shifts", "row_shifts_m"):
+            if isinstance(kw.get(key), list):
+                kw[key] = tuple(kw[key])
         try:
             return cls(**kw)
         except ConfigError as exc:
@@ -230,6 +261,17 @@ def lane_shift_seeds(
     return out
 
 
+def row_shift_seeds(t_match_query: np.ndarray, shifts_m: Sequence[float]) -> list[tuple[str, np.ndarray]]:
+    """Seeds moved by +-d metres along the match scan's x axis (along the lane): [(label, 4x4)]."""
+    out = []
+    for d in shifts_m:
+        for sign in (1, -1):
+            s = np.eye(4)
+            s[0, 3] = sign * float(d)
+            out.append((f"row{'+' if sign > 0 else '-'}{float(d):g}m", s @ t_match_query))
+    return out
+
+
 def shared_fitness(
     verifier: Verifier, query: PreparedScan, match: PreparedScan, t_a: np.ndarray, t_b: np.ndarray
 ) -> tuple[float, float]:
@@ -270,7 +312,7 @@ def lane_alternatives(
     t_match_query: np.ndarray,
     settings: AliasingSettings,
 ) -> list[Alternative]:
-    """The match registered from every lane-shifted seed of the candidate's pose.
+    """The match registered from every lane-shifted and row-shifted seed of the candidate's pose.
 
     Each alternative's fitness and the candidate's `reference` fitness are counted on the query
     points both poses keep in range (`shared_fitness`). The seeds are registered together
@@ -279,6 +321,7 @@ def lane_alternatives(
     placed in the match once for all of them.
     """
     seeds = lane_shift_seeds(t_match_query, settings.row_spacing, settings.lane_shifts)
+    seeds += row_shift_seeds(t_match_query, settings.row_shifts_m)
     if not seeds:
         return []
     regs = verifier.refine_many(query, match, [seed for _, seed in seeds])

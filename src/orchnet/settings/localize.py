@@ -92,6 +92,11 @@ class LocalizeConfig(Section):
     loop_lane_shifts: list[int] = Field(
         [1, 2], description="lane-shifted seeds of the uniqueness test, in row spacings (each >= 1)"
     )
+    loop_row_shifts_m: list[float] = Field(
+        [],
+        description="along-row shifted seeds of the uniqueness test, metres (the loop detector uses 3 and 6; "
+        "off here: not measured in localisation yet)",
+    )
     loop_odometry_check: bool = Field(
         False,
         description="the loop detector's odometry consistency vote: a proposal must agree, through the "
@@ -169,6 +174,8 @@ class LocalizeConfig(Section):
             raise ValueError(f"min_particles ({self.min_particles}) > max_particles ({self.max_particles})")
         if any(isinstance(k, bool) or k < 1 for k in self.loop_lane_shifts):
             raise ValueError(f"loop_lane_shifts {self.loop_lane_shifts}: expected whole row spacings >= 1")
+        if any(isinstance(d, bool) or not d > 0 for d in self.loop_row_shifts_m):
+            raise ValueError(f"loop_row_shifts_m {self.loop_row_shifts_m}: expected metres > 0")
         if self.band_z_min >= self.band_z_max:
             raise ValueError(f"band_z_min ({self.band_z_min}) must be below band_z_max ({self.band_z_max})")
         return self
