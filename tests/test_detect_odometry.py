@@ -232,7 +232,7 @@ def test_pose_drift_follows_the_streamed_poses_through_the_cli(placed, tiny_chec
     meta = (other / "meta.yaml").read_text().replace("source: orchnet-sim", "source: elsewhere")
     (other / "meta.yaml").write_text(meta)
     assert drift(data=other) == default
-    (other / "meta.yaml").write_text(meta + "poses: gnss\n")
+    (other / "meta.yaml").write_text(meta + "pose_source: gnss\n")
     assert drift(data=other) == 0.0
     for bad in ("-0.1", "nan", "2"):
         r = detect("--pose-drift", bad)

@@ -465,11 +465,11 @@ def test_row_shifted_registration_rejects_a_uniform_row(verifier):
 def test_pose_drift_of_gnss_poses():
     from orchnet.loops.aliasing import pose_drift_of
 
-    assert pose_drift_of({"poses": "GNSS"}) == 0.0
+    assert pose_drift_of({"pose_source": "GNSS"}) == 0.0
     assert pose_drift_of({"source": "orchnet-sim", "sim": {"rtk_noise_m": 0.015}}) == 0.0
     # a simulated run without the GNSS model, a dataset that says nothing, odometry poses: no rule
     assert pose_drift_of({"source": "orchnet-sim", "sim": {}}) is None
-    assert pose_drift_of({"source": "kitti"}) is None and pose_drift_of({"poses": "odometry"}) is None
+    assert pose_drift_of({"source": "kitti"}) is None and pose_drift_of({"pose_source": "tf_poses.txt"}) is None
     assert pose_drift_of(None) is None
 
 

@@ -287,7 +287,7 @@ def register(app: typer.Typer) -> None:
             None,
             "--pose-drift",
             help="With --verify: how far the poses the odometry rules get may drift, as a share of the path "
-            "driven (default: 0 for a dataset's own GNSS poses, meta.yaml 'poses: gnss' or a simulated run; "
+            "driven (default: 0 for a dataset's own GNSS poses, meta.yaml 'pose_source: gnss' or a simulated run; "
             "else 0.02).",
         ),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),

@@ -102,12 +102,13 @@ def pose_drift_of(meta: Mapping[str, Any] | None) -> float | None:
 
     A GNSS position's error is bounded (an RTK fix within centimetres, a float episode within tens of
     centimetres) and does not grow with the distance driven, unlike an odometry's. A dataset says so
-    with `poses: gnss` in its meta.yaml; an orchnet-simulated run writes its poses as RTK fixes with
-    float episodes (sim.rtk_noise_m, sim.gnss_float_*), so it is GNSS too.
+    with `pose_source: gnss` in its meta.yaml (what `orchnet convert` writes for a bag's NavSatFix
+    poses); an orchnet-simulated run writes its poses as RTK fixes with float episodes
+    (sim.rtk_noise_m, sim.gnss_float_*), so it is GNSS too.
     """
     if not isinstance(meta, Mapping):
         return None
-    if str(meta.get("poses", "")).lower() == "gnss":
+    if str(meta.get("pose_source", "")).lower() == "gnss":
         return 0.0
     sim = meta.get("sim")
     if meta.get("source") == "orchnet-sim" and isinstance(sim, Mapping) and "rtk_noise_m" in sim:
