@@ -466,6 +466,38 @@ def crop_block(folder: Path) -> str:
     )
 
 
+def detect_block(files: list[Path]) -> str:
+    """docs/loops.md's detect-v3 block: one row per `orchnet detect --json` output (NAME.json: run NAME)."""
+
+    def pct(v) -> str:
+        return "-" if v is None else f"{100 * v:.1f} %"
+
+    lines = [
+        "| run | odometry (drift) | frames | accepted | precision | loop recall (anchors) | pose-wrong | scans/s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for f in files:
+        try:
+            d = json.loads(f.read_text())
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"{f}: not an `orchnet detect --json` output ({exc})") from None
+        m = d.get("metrics")
+        if not isinstance(m, dict) or "precision" not in m:
+            raise SystemExit(f"{f}: no metrics (run detect on a dataset with poses)")
+        drift = (d.get("aliasing") or {}).get("odometry_drift")
+        odo = d.get("odometry", "dataset") + ("" if drift is None else f" ({drift:g})")
+        false = m["accepted"] - m["true_positives"]
+        prec = pct(m["precision"]) + (f" ({false} false)" if false else "")
+        recall = f"{pct(m['recall'])} ({m['anchors_with_true_loop']:,} / {m['anchors']:,})"
+        wrong = m.get("pose_wrong")
+        lines.append(
+            f"| {f.stem} | {odo} | {d['frames']:,} | {d['accepted']:,} | {prec} | {recall} | "
+            f"{'-' if wrong is None else wrong} | {d['scans_per_s']:.1f} |"
+        )
+    names = " ".join(f.name for f in files)
+    return "\n".join(lines) + f"\n\n(copied from {names} by `python scripts/docs_tables.py --detect FILE...`.)\n"
+
+
 def replace_block(text: str, name: str, body: str) -> str:
     """`text` with the block NAME's body replaced; SystemExit if the markers are missing."""
     pattern = re.compile(
@@ -513,8 +545,12 @@ def main() -> None:
     ap.add_argument("--demo", type=Path, help="an `orchnet demo` run folder: rewrite the README's demo-quick block")
     ap.add_argument("--localize", type=Path, help="folder of `orchnet localize --json` outputs: docs/localize.md block")
     ap.add_argument("--crop", type=Path, help="a scripts/crop_ablation.py --out folder: docs/training.md crop block")
+    ap.add_argument("--detect", type=Path, nargs="+", help="`orchnet detect --json` outputs: docs/loops.md block")
     args = ap.parse_args()
     stale = []
+    if args.detect:
+        rewrite_block("docs/loops.md", "detect-v3", detect_block(args.detect))
+        return
     if args.crop:
         rewrite_block("docs/training.md", "crop-ablation", crop_block(args.crop))
         return

@@ -200,3 +200,29 @@ def test_crop_block_copies_the_table_and_names_its_crops(docs_tables, tmp_path):
     (tmp_path / "crop_table.md").write_text("| method | crop |\n|---|---|\n")
     with pytest.raises(SystemExit, match="found none"):
         docs_tables.crop_block(tmp_path)
+
+
+def test_detect_block_has_a_row_per_json_with_its_scores(docs_tables, tmp_path):
+    d = {
+        "odometry": "dataset",
+        "frames": 1677,
+        "accepted": 200,
+        "scans_per_s": 5.29,
+        "aliasing": {"odometry_drift": 0.0},
+        "metrics": {
+            "accepted": 200,
+            "true_positives": 198,
+            "precision": 0.99,
+            "recall": 0.5,
+            "anchors": 1600,
+            "anchors_with_true_loop": 800,
+            "pose_wrong": 3,
+        },
+    }
+    (tmp_path / "s1000_cross.json").write_text(json.dumps(d))
+    body = docs_tables.detect_block([tmp_path / "s1000_cross.json"])
+    row = body.splitlines()[2]
+    assert row == "| s1000_cross | dataset (0) | 1,677 | 200 | 99.0 % (2 false) | 50.0 % (800 / 1,600) | 3 | 5.3 |"
+    (tmp_path / "bad.json").write_text(json.dumps({**d, "metrics": None}))
+    with pytest.raises(SystemExit, match="no metrics"):
+        docs_tables.detect_block([tmp_path / "bad.json"])
