@@ -432,7 +432,9 @@ def test_row_shift_seeds_move_along_the_lane():
 def test_row_shift_settings_validate_and_round_trip():
     from orchnet.loops.aliasing import AliasingSettings
 
-    assert AliasingSettings().row_shifts_m == (3.0, 6.0)
+    assert AliasingSettings().row_shifts_m == (3.0, 6.0) and AliasingSettings().row_shifts_within_run is False
+    with pytest.raises(ConfigError, match="row_shifts_within_run"):
+        AliasingSettings(row_shifts_within_run="no")
     s = AliasingSettings(row_shifts_m=[2, 4.5])
     assert s.row_shifts_m == (2.0, 4.5) and AliasingSettings.from_dict(json.loads(json.dumps(s.to_dict()))) == s
     for bad in ([0.0], [-3.0], ["3"], 3.0):
@@ -555,6 +557,37 @@ def test_detector_rejects_the_look_alike_lane_and_says_why(tiny_model):
     assert c.to_dict()["reason"] == c.reason and c.to_dict()["accepted"] is False
     (loop,) = off.add(scans[1])  # registration alone accepts it
     assert loop.accepted and loop.reason.startswith("accepted: registration")
+
+
+def test_detector_registers_row_shifts_only_across_runs(tiny_model, monkeypatch):
+    """Same map, same query scan: the along-row seeds are registered in query mode, not within a run."""
+    from orchnet.loops import LoopDetector, aliasing
+
+    seen: list = []
+    original = aliasing.lane_alternatives
+
+    def recording(verifier, query, match, t, settings):
+        out = original(verifier, query, match, t, settings)
+        seen.append(sorted(a.label for a in out))
+        return out
+
+    monkeypatch.setattr(aliasing, "lane_alternatives", recording)
+    world = _orchard(periodic=False, seed=2)
+    stored, query = _scan(world, 0.0, 0.0), _scan(world, 0.4, 0.0)
+    for within, mode, want in (
+        (False, "insert", ["lane+1", "lane+2", "lane-1", "lane-2"]),
+        (False, "query", ["lane+1", "lane+2", "lane-1", "lane-2", "row+3m", "row+6m", "row-3m", "row-6m"]),
+        (True, "insert", ["lane+1", "lane+2", "lane-1", "lane-2", "row+3m", "row+6m", "row-3m", "row-6m"]),
+    ):
+        seen.clear()
+        det = LoopDetector.from_checkpoint(
+            tiny_model, window=0, verify=True, aliasing={"sequence_length": 0, "row_shifts_within_run": within}
+        )
+        det.add(stored)
+        loops = det.add(query, mode=mode)
+        assert seen == [want], (within, mode)
+        # a distinct place: the true pose beats every shifted one, so the loop stands either way
+        assert len(loops) == 1 and loops[0].match == 0 and loops[0].reason.startswith("accepted")
 
 
 def test_detector_defaults_and_saved_settings(tmp_path, tiny_model):

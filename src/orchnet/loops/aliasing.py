@@ -10,7 +10,10 @@ a verified candidate is trusted only after three tests, in this order (each can 
    `same_pose_m` of the candidate's pose, (b) the same match registered from seeds shifted by
    each of `row_shifts_m` forwards and backwards along the lane (the match scan's x axis): a
    cross-season registration in a uniform canopy wall can slide metres along the row at a high
-   fitness, and then it tells nothing about where along the row the query is, and (c) the other
+   fitness, and then it tells nothing about where along the row the query is (the detector registers
+   these for queries against a map of another run only, unless `row_shifts_within_run`: within one
+   run the scene is the same, and in the leafless autumn runs the along-row seeds fit nearly as well
+   as the truth and rejected every loop), and (c) the other
    candidates of the top-k list that
    place the query somewhere else (more than half a row spacing away when the database frames
    have poses; more than `same_place_frames` frames apart in the database otherwise).
@@ -133,6 +136,7 @@ class AliasingSettings:
     row_spacing: float = DEFAULT_ROW_SPACING
     lane_shifts: tuple[int, ...] = (1, 2)
     row_shifts_m: tuple[float, ...] = (3.0, 6.0)
+    row_shifts_within_run: bool = False
     margin: float = 0.05
     same_pose_m: float = 1.0
     same_place_frames: int = 10
@@ -164,6 +168,7 @@ class AliasingSettings:
                 and all(_real(d, 0.0, strict=True) for d in self.row_shifts_m),
                 "a list of along-row shifts in metres, each > 0 (empty: off)",
             ),
+            "row_shifts_within_run": (isinstance(self.row_shifts_within_run, bool), "true or false"),
             "margin": (_real(self.margin, 0.0) and self.margin <= 1.0, "a fitness margin in [0, 1]"),
             "same_pose_m": (_real(self.same_pose_m, 0.0, strict=True), "metres > 0"),
             "same_place_frames": (_whole(self.same_place_frames, 0), "a whole number of frames >= 0"),

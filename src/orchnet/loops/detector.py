@@ -631,8 +631,14 @@ class LoopDetector:
                 c.reason = "accepted: registration (aliasing tests off)"
             return kept
 
+        # the along-row seeds test queries against a map of another run (mode "query"), where a
+        # changed scene lets a registration slide along the row; within a run only with row_shifts_within_run
+        settings = self.aliasing
+        if filt is not self._filters["query"] and not settings.row_shifts_within_run and settings.row_shifts_m:
+            settings = settings.replace(row_shifts_m=[])
+
         def alternatives(c: LoopCandidate) -> list[Any]:
-            return lane_alternatives(v, query, self._scans[c.match], c.relative_pose, self.aliasing)
+            return lane_alternatives(v, query, self._scans[c.match], c.relative_pose, settings)
 
         def match_pose(m: int) -> np.ndarray | None:
             return self._poses[m]
