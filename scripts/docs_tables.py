@@ -494,8 +494,10 @@ def detect_block(files: list[Path]) -> str:
             f"| {f.stem} | {odo} | {d['frames']:,} | {d['accepted']:,} | {prec} | {recall} | "
             f"{'-' if wrong is None else wrong} | {d['scans_per_s']:.1f} |"
         )
-    names = " ".join(f.name for f in files)
-    return "\n".join(lines) + f"\n\n(copied from {names} by `python scripts/docs_tables.py --detect FILE...`.)\n"
+    return "\n".join(lines) + (
+        "\n\n(one `orchnet detect --json` output per row, the file named after the run; copied by "
+        "`python scripts/docs_tables.py --detect FILE...`.)\n"
+    )
 
 
 def replace_block(text: str, name: str, body: str) -> str:
