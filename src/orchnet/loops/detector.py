@@ -263,7 +263,6 @@ class LoopDetector:
         aliasing: AliasingSettings | dict[str, Any] | bool | None = None,
     ) -> None:
         from orchnet.inference import ScanDescriber
-        from orchnet.loops.aliasing import AliasingFilter
 
         if index not in INDEX_KINDS:
             raise ConfigError(f"index={index!r}: expected one of {', '.join(INDEX_KINDS)}")
@@ -290,7 +289,7 @@ class LoopDetector:
         self.verifier = verifier
         #: aliasing rejection (orchnet.loops.aliasing); on by default when verifying, used only then
         self.aliasing = _aliasing_settings(aliasing, self.verify)
-        self._filters = {mode: AliasingFilter(self.aliasing) for mode in ADD_MODES}
+        self._reset_filters()
         self._queries = 0  # add(mode="query") calls so far: the query's frame number
         #: per add() mode, the latest queries' (pose or None, prepared scan): each query's own scan a little
         #: way back, which sets its scene-relative fitness threshold (Verifier.scene_threshold)
@@ -483,7 +482,7 @@ class LoopDetector:
             end = self._n if query else max(0, frame - self.window)
             self.last_own_fitness = self._own_fitness(prepared, None if pose is None else pose_m, mode)
             self.last_threshold = self.verifier.scene_threshold(self.last_own_fitness)
-            cands = self._verify(frame, prepared, d, end, None if pose is None else pose_m, self._filters[mode])
+            cands = self._verify(frame, prepared, d, end, None if pose is None else pose_m, mode)
             if self.verifier.relative_threshold > 0:  # the scans a later query's own fitness registers to
                 self._own[mode].append((None if pose is None else pose_m, prepared))
         if query:
@@ -499,10 +498,22 @@ class LoopDetector:
 
     def set_aliasing(self, aliasing: AliasingSettings | dict[str, Any] | bool | None) -> None:
         """Change the aliasing settings (see __init__); the tests' memory of earlier queries is cleared."""
-        from orchnet.loops.aliasing import AliasingFilter
 
         self.aliasing = _aliasing_settings(aliasing, self.verify)
-        self._filters = {mode: AliasingFilter(self.aliasing) for mode in ADD_MODES}
+        self._reset_filters()
+
+    def _reset_filters(self) -> None:
+        """One aliasing filter per add() mode, and the settings its alternatives are registered with.
+
+        The along-row seeds test queries against a map of another run (mode "query"), where a changed
+        scene lets a registration slide along the row; within a run only with row_shifts_within_run.
+        """
+        from orchnet.loops.aliasing import AliasingFilter
+
+        a = self.aliasing
+        self._filters = {mode: AliasingFilter(a) for mode in ADD_MODES}
+        within = a if a.row_shifts_within_run or not a.row_shifts_m else a.replace(row_shifts_m=[])
+        self._alternative_settings = {mode: a if mode == "query" else within for mode in ADD_MODES}
 
     #: at most this many stored scans keep their registration structures in memory (rebuilt on demand)
     CACHED_SCANS = 2048
@@ -540,7 +551,7 @@ class LoopDetector:
         return float(fit)
 
     def _verify(
-        self, frame: int, query: PreparedScan, d: np.ndarray, end: int, pose: np.ndarray | None, filt: Any
+        self, frame: int, query: PreparedScan, d: np.ndarray, end: int, pose: np.ndarray | None, mode: str
     ) -> list[LoopCandidate]:
         """Register the candidates of last_candidates (fitness, pose, reason set), apply the aliasing tests.
 
@@ -550,6 +561,7 @@ class LoopDetector:
         from orchnet.loops.aliasing import lane_alternatives, register_from, registration_reason
 
         cands = list(self.last_candidates)  # step appends the odometry's proposals: last_proposals
+        filt, settings = self._filters[mode], self._alternative_settings[mode]
 
         for c in cands:
             if self._scans[c.match] is None:
@@ -630,12 +642,6 @@ class LoopDetector:
             for c in kept:
                 c.reason = "accepted: registration (aliasing tests off)"
             return kept
-
-        # the along-row seeds test queries against a map of another run (mode "query"), where a
-        # changed scene lets a registration slide along the row; within a run only with row_shifts_within_run
-        settings = self.aliasing
-        if filt is not self._filters["query"] and not settings.row_shifts_within_run and settings.row_shifts_m:
-            settings = settings.replace(row_shifts_m=[])
 
         def alternatives(c: LoopCandidate) -> list[Any]:
             return lane_alternatives(v, query, self._scans[c.match], c.relative_pose, settings)
