@@ -264,3 +264,59 @@ def test_loop_scene_threshold_turns_the_measured_rule_on_in_the_proposer(world, 
     off = world["cfg"].model_copy(update={"loop_verify": True, "loop_scene_threshold": False})
     prop, _ = checkpoint_proposer(tiny_checkpoint, seq, seq, off)
     assert not prop.scene_threshold and prop.verifier.relative_threshold == 0.0
+
+
+def test_verified_proposer_odometry_proposals_keep_proposing_where_the_descriptor_fails():
+    """After a trusted proposal, the map frame the odometry predicts is registered and proposed at the true pose,
+    although the descriptor now retrieves a wrong place; with loop_odometry_proposals 0 nothing is proposed."""
+    from orchnet.localize.odometry import poses_to_se2
+    from orchnet.localize.proposals import DescriptorProposer, VerifiedProposer
+    from orchnet.loops.verify import Verification
+
+    n = 40
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = np.arange(n) * 1.0  # map frame q is where query q is
+    retrieved = [q if q < 12 else (q + 15) % n for q in range(n)]  # from query 12 on: a place 15 m away
+    refined = []
+
+    class TrueNearby:
+        """A registration finds the true relative pose when it starts within 1.5 m of it, else fails."""
+
+        threshold, max_translation = 0.8, 10.0
+
+        def prepare(self, points):
+            return int(points[0, 0])
+
+        def _true(self, q, m):
+            return np.linalg.inv(poses[m]) @ poses[q]
+
+        def register(self, q, m):
+            ok = abs(q - m) <= 1
+            rel = self._true(q, m) if ok else np.eye(4)
+            return Verification(fitness=0.9 if ok else 0.3, relative_pose=rel, accepted=ok)
+
+        def refine(self, q, m, init, coarse=False):
+            refined.append((q, m))
+            true = self._true(q, m)
+            if np.linalg.norm(np.asarray(init)[:3, 3] - true[:3, 3]) <= 1.5:
+                return 0.9, true
+            return 0.3, np.asarray(init, dtype=np.float64)
+
+    def make(k):
+        db = np.eye(n, dtype=np.float32)
+        base = DescriptorProposer(db, poses_to_se2(poses), db[retrieved], top_n=1, use_faiss=False)
+        scans = lambda i: np.full((10, 3), float(i))  # noqa: E731
+        cfg = LocalizeConfig(loop_unique=False, loop_odometry_check=True, loop_odometry_proposals=k)
+        prop = VerifiedProposer(base, poses, scans, scans, verifier=TrueNearby(), aliasing=proposal_aliasing(cfg, 4.0))
+        prop.set_odometry(poses_to_se2(poses) + np.array([100.0, -50.0, 0.0]))  # another odometry frame
+        return prop
+
+    on = make(1)
+    got = [on.propose(q)[0] for q in range(8, 30)]
+    assert all(len(p) == 1 for p in got)
+    np.testing.assert_allclose(np.stack([p[0, :2] for p in got]), poses[8:30, :2, 3], atol=1e-9)
+    assert {(q, q) for q in range(12, 30)} <= set(refined)  # the predicted frame, registered from the prediction
+    assert on.registrations == len(range(8, 30)) + len(refined)  # the proposals count as registrations
+    off = make(0)
+    assert [len(off.propose(q)[0]) for q in range(8, 30)] == [1] * 4 + [0] * 18
+    assert proposal_aliasing(LocalizeConfig(loop_odometry_proposals=2), 3.5).odometry_proposals == 0  # needs the check

@@ -6,6 +6,7 @@ Any source works as long as it follows `LoopProposer`: ORCHNet or a baseline net
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
@@ -257,6 +258,40 @@ class VerifiedProposer:
 
         return alts
 
+    def _proposer(self, query: int, q, threshold: float | None):
+        """The aliasing filter's `propose` (orchnet.loops.aliasing.Proposer): the map frames nearest the pose the
+        latest trusted proposal and the odometry predict, registered from that pose (the detector's odometry
+        proposals, setting `odometry_proposals`), or one given map frame from a given seed."""
+        from orchnet.loops.aliasing import register_from, registration_reason
+        from orchnet.loops.detector import LoopCandidate
+
+        v, s = self.verifier, self.aliasing
+        thr = v.threshold if threshold is None else threshold
+        xyz = self.db_poses[:, :3, 3]
+
+        def register(m: int, seed: np.ndarray) -> LoopCandidate:
+            fit, rel = register_from(v, q, self._db(m), seed, coarse=True)
+            d = self.base.descriptor(query).astype(np.float64) - self.base.db[m].astype(np.float64)
+            c = LoopCandidate(query, m, float(np.linalg.norm(d)), float(fit), rel)
+            c.reason = registration_reason(float(fit), float(np.linalg.norm(rel[:3, 3])), thr, v.max_translation)
+            c.accepted = c.reason is None
+            return c
+
+        def propose(predicted, exclude, frame=None, seed=None) -> list[LoopCandidate]:
+            if predicted is None:
+                ok = frame is not None and 0 <= frame < len(xyz) and frame not in exclude and seed is not None
+                return [register(int(frame), np.asarray(seed, dtype=np.float64))] if ok else []
+            gap = np.linalg.norm(xyz - np.asarray(predicted)[:3, 3], axis=1)
+            out: list[LoopCandidate] = []
+            for m in np.argsort(gap, kind="stable"):
+                if len(out) >= s.odometry_proposals or not gap[m] <= s.proposal_m:
+                    break
+                if int(m) not in exclude:
+                    out.append(register(int(m), np.linalg.inv(self.db_poses[m]) @ predicted))
+            return out
+
+        return propose
+
     def propose(self, query: int | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(k, 3) trusted candidate poses x, y, theta and (k,) fitness scores; empty when none is trusted."""
         from orchnet.localize.odometry import poses_to_se2
@@ -283,7 +318,18 @@ class VerifiedProposer:
             pose = None
             if self.odometry is not None and self.aliasing.odometry and 0 <= int(query) < len(self.odometry):
                 pose = self.odometry[int(query)]
-            kept = self._filter.step(int(query), pose, cands, self._alternatives(q), lambda m: self.db_poses[m])
+            kept = self._filter.step(
+                int(query),
+                pose,
+                cands,
+                self._alternatives(q),
+                lambda m: self.db_poses[m],
+                self._proposer(int(query), q, threshold)
+                if pose is not None and self.aliasing.odometry_proposals
+                else None,
+                getattr(self.verifier, "max_translation", math.inf),
+            )
+            self.registrations += len(cands) - len(idx)
         else:
             kept = [c for c in cands if c.accepted]
         for c in cands:

@@ -230,6 +230,7 @@ def proposal_aliasing(cfg: LocalizeConfig, row_spacing: float):
         row_shifts_m=tuple(cfg.loop_row_shifts_m) if unique else (),
         margin=float(cfg.loop_unique_margin) if unique else 0.0,
         odometry=bool(cfg.loop_odometry_check),
+        odometry_proposals=int(cfg.loop_odometry_proposals) if cfg.loop_odometry_check else 0,
         sequence_length=0,
     )
 

@@ -102,6 +102,13 @@ class LocalizeConfig(Section):
         description="the loop detector's odometry consistency vote: a proposal must agree, through the "
         "odometry, with at least as many of the recent proposals as it disagrees with",
     )
+    loop_odometry_proposals: int = Field(
+        0,
+        ge=0,
+        description="with loop_odometry_check: map frames nearest the pose the latest trusted proposal and the "
+        "odometry predict, registered from that pose and judged with the other candidates (the loop detector's "
+        "odometry proposals; 0: off)",
+    )
     loop_scene_threshold: bool = Field(
         False,
         description="the loop detector's scene-relative fitness threshold (Verifier.scene_threshold from the "
