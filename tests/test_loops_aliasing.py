@@ -783,3 +783,62 @@ def test_replay_looks_up_the_odometry_proposals_in_the_near_dump():
     # without the near dump (or without poses) nothing is proposed
     assert [(q, m) for q, m, _ in vr.replay(z, 0.8, settings, "truth", None)["loops"]] == [(10, 0)]
     assert [(q, m) for q, m, _ in vr.replay(z, 0.8, settings, "none", near)["loops"]] == [(10, 0)]
+
+
+def test_own_pose_check_refuses_a_loop_its_stream_s_poses_contradict():
+    """Within one stream, a registration that puts the query 7 m (two lanes) from where the stream's own poses
+    do is refused, and a true one is kept; the tolerance grows by odometry_drift per metre of path between the
+    two frames; a filter of another run's map (same_stream False) and pose_check off do not test it."""
+    from orchnet.loops.aliasing import AliasingFilter, AliasingSettings
+
+    base = {"sequence_length": 0, "late_confirmations": False, "sequence_open": 0, "odometry_proposals": 0}
+    poses = {k: _shift(x=float(k)) for k in range(200)}  # frame k at x = k metres: path k metres
+
+    def run(q_alias, drift=0.0, same_stream=True, **kw):
+        f = AliasingFilter(AliasingSettings(**{**base, "odometry_drift": drift, **kw}), same_stream=same_stream)
+        for k in range(q_alias):  # the frames before the query, no candidates: the filter records their path
+            f.step(k, poses[k], [], _none, poses.get)
+        # query q_alias truly lies 2 m past frame 10... so a loop to frame 10 registered 7 m across is wrong
+        truth = np.linalg.inv(poses[10]) @ poses[q_alias]
+        alias = truth @ _shift(y=7.0)
+        c = _cand(q_alias, 10, 0.92, t=alias)
+        t = _cand(q_alias, 11, 0.85, t=np.linalg.inv(poses[11]) @ poses[q_alias])
+        out = f.step(q_alias, poses[q_alias], [c, t], _none, poses.get)
+        return c, t, out
+
+    c, t, out = run(60)
+    assert out == [t] and not c.accepted and c.reason.startswith("odometry: 7.00 m off the stream's own poses")
+    assert "(tolerance 1.00 m)" in c.reason and t.accepted
+    # an odometry's 2 %: 50 m of path between frame 10 and query 60 -> 1 + 1.0 m, still below 7 m
+    c, _, _ = run(60, drift=0.02)
+    assert c.reason.startswith("odometry: 7.00 m") and "(tolerance 2.00 m)" in c.reason
+    # 180 m of path at 4 %: 1 + 7.2 m tolerance, the poses no longer tell the alias apart (it fits best)
+    c, t, out = run(190, drift=0.04)
+    assert out == [c] and c.reason.startswith("accepted: margin 0.070") and t.reason.startswith("not_best")
+    for kw in ({"same_stream": False}, {"pose_check": False}):  # not tested: the alias fits best and wins
+        c, t, out = run(60, **kw)
+        assert out == [c] and c.accepted and t.reason.startswith("not_best")
+
+
+def test_detector_checks_loops_against_the_run_s_own_poses_within_a_run_only(tiny_model, tmp_path):
+    """The same scans: within a run, a pose 7 m from where the scans register refuses the loop; a pose that
+    agrees keeps it; against a saved map (query mode) the map's poses are another run's, so it is not tested."""
+    from orchnet.loops import LoopDetector
+
+    world = _orchard(periodic=False, seed=2)
+    stored, query = _scan(world, 0.0, 0.0), _scan(world, 0.4, 0.0)
+    for pose, ok in ((_shift(x=0.4), True), (_shift(x=0.4, y=7.0), False)):
+        det = LoopDetector.from_checkpoint(tiny_model, window=0, verify=True, aliasing={"sequence_length": 0})
+        det.add(stored, pose=_shift())
+        loops = det.add(query, pose=pose)
+        (c,) = [c for c in det.last_candidates if c.match == 0]
+        assert bool(loops) is ok and c.accepted is ok, c.reason
+        if not ok:
+            # 1 m + 2 % of the 7.01 m the poses moved between the two frames
+            assert c.reason == "odometry: 7.00 m off the stream's own poses (tolerance 1.14 m)"
+    det = LoopDetector.from_checkpoint(tiny_model, window=0, verify=True, aliasing={"sequence_length": 0})
+    det.add(stored, pose=_shift())
+    det.save(tmp_path / "map")
+    m = LoopDetector.load(tmp_path / "map")
+    (c,) = m.add(query, pose=_shift(x=0.4, y=7.0), mode="query")
+    assert c.match == 0 and c.reason.startswith("accepted")

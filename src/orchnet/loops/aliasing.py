@@ -24,6 +24,14 @@ a verified candidate is trusted only after three tests, in this order (each can 
    where the other's registration puts it. A candidate is kept when it agrees with at least as
    many of the unique candidates of the last `odometry_window` queries as it disagrees with
    (pairwise consistency in the spirit of PCM, decided online by a vote).
+   **Own poses** (`pose_check`, for a filter whose matches belong to the same stream as its queries:
+   the detector's within-run modes): the stream's own poses already say where the match frame lies
+   relative to the query, within odometry_tolerance_m + odometry_drift x (path between the two
+   frames); a candidate whose registration puts the query farther from where those poses do is
+   refused (`odometry: ... off the stream's own poses`) before the best candidate is chosen, and is no
+   alternative of the others either. With GNSS poses (drift 0) this bounds every loop to the fix's
+   error; with an odometry's 2 % it still stops a two-lane (7 m) alias until the path between the
+   visits exceeds 300 m. The drift must bound the poses' real error, or true loops are refused.
 3. **sequential consistency**: a loop is confirmed only when `sequence_length` - 1 of the
    previous `sequence_length` - 1 + `sequence_gap` queries also hold candidates that passed 1
    and 2 and whose matches lie within `sequence_frames` frames per frame of query distance of
@@ -144,6 +152,7 @@ class AliasingSettings:
     odometry_tolerance_m: float = 1.0
     odometry_drift: float = 0.02
     odometry_window: int = 300
+    pose_check: bool = True
     sequence_length: int = 3
     sequence_gap: int = 1
     sequence_frames: int = 5
@@ -176,6 +185,7 @@ class AliasingSettings:
             "odometry_tolerance_m": (_real(self.odometry_tolerance_m, 0.0, strict=True), "metres > 0"),
             "odometry_drift": (_real(self.odometry_drift, 0.0), "a share of the path >= 0"),
             "odometry_window": (_whole(self.odometry_window, 1), "a whole number of queries >= 1"),
+            "pose_check": (isinstance(self.pose_check, bool), "true or false"),
             "sequence_length": (_whole(self.sequence_length, 0), "a whole number of queries >= 0 (0: off)"),
             "sequence_gap": (_whole(self.sequence_gap, 0), "a whole number of queries >= 0"),
             "sequence_frames": (_whole(self.sequence_frames, 0), "a whole number of frames >= 0"),
@@ -386,8 +396,11 @@ class AliasingFilter:
     (`confirmed_at` set). Every candidate's `accepted` and `reason` are set.
     """
 
-    def __init__(self, settings: AliasingSettings) -> None:
+    def __init__(self, settings: AliasingSettings, same_stream: bool = False) -> None:
         self.settings = settings
+        #: the matches are earlier queries of this stream, numbered alike (the own-pose test applies)
+        self.same_stream = bool(same_stream)
+        self._path_at: dict[int, float] = {}  # the odometry path length at each query of this stream
         # the evidence (or None) of the last sequence_length - 1 + sequence_gap steps, oldest first
         self._recent: deque[_Evidence | None] = deque(
             maxlen=max(settings.sequence_length - 1 + settings.sequence_gap, 1)
@@ -402,7 +415,7 @@ class AliasingFilter:
 
     def reset(self) -> None:
         """Forget every earlier query (a new stream)."""
-        self.__init__(self.settings)  # type: ignore[misc]
+        self.__init__(self.settings, self.same_stream)  # type: ignore[misc]
 
     # the state a frame adds even without candidates: the odometry path length
     def _advance(self, pose: np.ndarray | None) -> float:
@@ -444,6 +457,8 @@ class AliasingFilter:
         """
         s = self.settings
         path = self._advance(query_pose)
+        if self.same_stream and math.isfinite(path):
+            self._path_at[int(query)] = path
         while self._pool and self._pool[0].query < query - s.odometry_window:
             self._pool.popleft()
         ref = self._reference(query_pose, path)
@@ -550,6 +565,8 @@ class AliasingFilter:
                     if supported(c):
                         relaxed.append(c)
         eligible = passed + relaxed
+        off_pose = self._own_pose_refusals(query, query_pose, path, eligible, match_pose)
+        eligible = [c for c in eligible if id(c) not in off_pose]
         if not eligible:
             return []
         agrees = {id(c): agrees_odometry(c) for c in eligible}
@@ -582,7 +599,7 @@ class AliasingFilter:
             and best.relative_pose is not None
             and float(np.linalg.norm(best.relative_pose[:3, 3] - self._open_pose[:3, 3])) <= s.proposal_m
         )
-        others = self._topk_alternatives(best, candidates, match_pose)
+        others = self._topk_alternatives(best, [c for c in candidates if id(c) not in off_pose], match_pose)
         alts = [] if overrule or in_lane else alternatives(best)
         alts = [a for a in alts if not _same_pose(a.relative_pose, best.relative_pose, s.same_pose_m)]
         overruled = 0
@@ -654,6 +671,44 @@ class AliasingFilter:
         best.accepted = True
         best.reason = f"accepted: {margin_note}{odo_note}{seq_note}{low_note}"
         return [best, *late]
+
+    def own_pose_error(
+        self,
+        query_pose: np.ndarray | None,
+        path: float,
+        c: LoopCandidate,
+        match_pose: Callable[[int], np.ndarray | None],
+    ) -> tuple[float, float] | None:
+        """(metres between where c's registration and where the stream's own poses put the query, the tolerance),
+        or None when the own-pose test does not apply (off, another stream's map, a pose or path unknown)."""
+        s = self.settings
+        if not (s.odometry and s.pose_check and self.same_stream) or c.relative_pose is None:
+            return None
+        p_m = match_pose(c.match)
+        path_m = self._path_at.get(int(c.match))
+        if path_m is None or not (_finite_pose(query_pose) and _finite_pose(p_m) and math.isfinite(path)):
+            return None
+        here = (p_m @ c.relative_pose)[:3, 3]
+        err = float(np.linalg.norm(here - np.asarray(query_pose)[:3, 3]))
+        return err, s.odometry_tolerance_m + s.odometry_drift * abs(path - path_m)
+
+    def _own_pose_refusals(
+        self,
+        query: int,
+        query_pose: np.ndarray | None,
+        path: float,
+        eligible: list[LoopCandidate],
+        match_pose: Callable[[int], np.ndarray | None],
+    ) -> set[int]:
+        """ids of the eligible candidates the own-pose test refuses (their accepted / reason set)."""
+        out = set()
+        for c in eligible:
+            got = self.own_pose_error(query_pose, path, c, match_pose)
+            if got is not None and got[0] > got[1]:
+                c.accepted = False
+                c.reason = f"odometry: {got[0]:.2f} m off the stream's own poses (tolerance {got[1]:.2f} m)"
+                out.add(id(c))
+        return out
 
     def _confirm_late(self, query: int, match: int) -> list[LoopCandidate]:
         """The pending loops of the earlier queries of the sequence `query` confirmed, now accepted (oldest first)."""

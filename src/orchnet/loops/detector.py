@@ -511,7 +511,8 @@ class LoopDetector:
         from orchnet.loops.aliasing import AliasingFilter
 
         a = self.aliasing
-        self._filters = {mode: AliasingFilter(a) for mode in ADD_MODES}
+        # within a run the matches are the stream's own earlier frames (the own-pose test); a query's are a map's
+        self._filters = {mode: AliasingFilter(a, same_stream=mode != "query") for mode in ADD_MODES}
         within = a if a.row_shifts_within_run or not a.row_shifts_m else a.replace(row_shifts_m=[])
         self._alternative_settings = {mode: a if mode == "query" else within for mode in ADD_MODES}
 

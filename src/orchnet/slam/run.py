@@ -150,9 +150,10 @@ def run_slam(
         if aliasing is not None:  # lane shifts of the dataset's own row spacing
             from orchnet.loops.aliasing import row_spacing_of
 
-            spacing = row_spacing_of(place.meta)
-            if spacing:
-                det.set_aliasing(dataclasses.replace(aliasing, row_spacing=spacing))
+            spacing = row_spacing_of(place.meta) or aliasing.row_spacing
+            # the graph checks each loop against its optimised estimate (may_accept), not the raw odometry the
+            # detector's own-pose test would use: a drifting odometry is what the loops are there to correct
+            det.set_aliasing(dataclasses.replace(aliasing, row_spacing=spacing, pose_check=False))
         if gated is not None:
             max_t = gated.verifier.max_translation
             gated.keep = lambda m, q: graph.may_accept(m, q, max_t)
