@@ -842,3 +842,42 @@ def test_detector_checks_loops_against_the_run_s_own_poses_within_a_run_only(tin
     m = LoopDetector.load(tmp_path / "map")
     (c,) = m.add(query, pose=_shift(x=0.4, y=7.0), mode="query")
     assert c.match == 0 and c.reason.startswith("accepted")
+
+
+def test_out_of_reach_candidates_are_refused_unregistered_with_the_same_decisions(tiny_model, tiny_orchard):
+    """Streaming the tiny run with its poses: the stored frames farther from the query's own pose than the
+    registration can move plus the tolerance are refused without registering them, and every accepted loop,
+    and every registered candidate's decision, is the one of a detector that registers them all."""
+    from orchnet.data import load_sequence
+    from orchnet.loops import LoopDetector, aliasing
+
+    seq = load_sequence(tiny_orchard["autumn"])
+    n = min(len(seq), 90)
+    dets = []
+    for skip in (True, False):
+        det = LoopDetector.from_checkpoint(tiny_model, window=10, verify=True, top_k=5)
+        det.verifier.max_translation = 3.0  # the tiny orchard is 12 m long: a reach that leaves frames out of it
+        det.skip_out_of_reach = skip
+        dets.append(det)
+    calls = {"skip": 0, "all": 0}
+    loops = {"skip": [], "all": []}
+    decisions = {"skip": [], "all": []}
+    for k in range(n):
+        pts, pose = seq.scan(k), seq.poses[k]
+        for key, det in zip(("skip", "all"), dets):
+            out = det.add(pts, pose=pose)
+            loops[key].append([(c.match, c.fitness) for c in out])
+            calls[key] += sum(c.fitness is not None for c in det.last_candidates)
+            decisions[key].append({c.match: (c.fitness, c.accepted, c.reason) for c in det.last_candidates})
+    assert loops["skip"] == loops["all"]
+    skipped = [(k, m) for k, d in enumerate(decisions["skip"]) for m, (f, _, why) in d.items() if f is None]
+    assert skipped and calls["skip"] < calls["all"]
+    for k, m in skipped:
+        assert decisions["skip"][k][m][2].startswith("odometry: frame ") and not decisions["all"][k][m][1]
+    for k, d in enumerate(decisions["skip"]):
+        for m, (f, ok, why) in d.items():
+            if f is not None:
+                assert (f, ok) == decisions["all"][k][m][:2], (k, m, why)
+    assert (
+        aliasing.AliasingFilter(aliasing.AliasingSettings()).out_of_reach(seq.poses[5], 0, lambda m: None, 3.0) is None
+    )

@@ -565,7 +565,7 @@ class AliasingFilter:
                     if supported(c):
                         relaxed.append(c)
         eligible = passed + relaxed
-        off_pose = self._own_pose_refusals(query, query_pose, path, eligible, match_pose)
+        off_pose = self._own_pose_refusals(query_pose, path, candidates, match_pose)
         eligible = [c for c in eligible if id(c) not in off_pose]
         if not eligible:
             return []
@@ -694,21 +694,48 @@ class AliasingFilter:
 
     def _own_pose_refusals(
         self,
-        query: int,
         query_pose: np.ndarray | None,
         path: float,
-        eligible: list[LoopCandidate],
+        candidates: list[LoopCandidate],
         match_pose: Callable[[int], np.ndarray | None],
     ) -> set[int]:
-        """ids of the eligible candidates the own-pose test refuses (their accepted / reason set)."""
+        """ids of the registered candidates the own-pose test rules out: none of them is an alternative of
+        another, and those the registration had accepted are refused (accepted / reason set)."""
         out = set()
-        for c in eligible:
+        for c in candidates:
             got = self.own_pose_error(query_pose, path, c, match_pose)
             if got is not None and got[0] > got[1]:
-                c.accepted = False
-                c.reason = f"odometry: {got[0]:.2f} m off the stream's own poses (tolerance {got[1]:.2f} m)"
                 out.add(id(c))
+                if c.accepted or (c.reason or "").startswith("fitness"):
+                    c.reason = f"odometry: {got[0]:.2f} m off the stream's own poses (tolerance {got[1]:.2f} m)"
+                c.accepted = False
         return out
+
+    def out_of_reach(
+        self, query_pose: np.ndarray | None, match: int, match_pose: Callable[[int], np.ndarray | None], reach: float
+    ) -> str | None:
+        """Why stored frame `match` cannot pass the own-pose test for a query at `query_pose` whose registration
+        moves at most `reach` metres (the verifier's max_translation), else None; no state changes.
+
+        The registered query lies within `reach` of the match's pose, so a match farther than reach + the
+        tolerance from the query's own pose is refused whatever its registration: the detector need not
+        register it (the decision is the same, without the registration's time).
+        """
+        s = self.settings
+        p_m = match_pose(match)
+        path_m = self._path_at.get(int(match))
+        if not (s.odometry and s.pose_check and self.same_stream) or path_m is None or not math.isfinite(reach):
+            return None
+        if not (_finite_pose(query_pose) and _finite_pose(p_m)):
+            return None
+        path = self._path
+        if self._last_pose is not None:
+            path += float(np.linalg.norm(np.asarray(query_pose)[:3, 3] - self._last_pose[:3, 3]))
+        gap = float(np.linalg.norm(p_m[:3, 3] - np.asarray(query_pose)[:3, 3]))
+        tol = s.odometry_tolerance_m + s.odometry_drift * abs(path - path_m)
+        if gap <= reach + tol:
+            return None
+        return f"odometry: frame {match} lies {gap:.1f} m from the query by its own poses (> {reach + tol:.2f} m)"
 
     def _confirm_late(self, query: int, match: int) -> list[LoopCandidate]:
         """The pending loops of the earlier queries of the sequence `query` confirmed, now accepted (oldest first)."""

@@ -303,6 +303,9 @@ class LoopDetector:
         #: (aliasing settings odometry_proposals, sequence_proposals), registered, each with its
         #: reason; source "odometry" or "sequence"
         self.last_proposals: list[LoopCandidate] = []
+        #: refuse unregistered the candidates the own-pose test rules out whatever their registration
+        #: (AliasingFilter.out_of_reach); False registers them too (the same decisions; benchmarks/detector_speed.py)
+        self.skip_out_of_reach = True
         self._index = make_index(index, self.dim, **self.index_params)
         self._desc = np.empty((1024, self.dim), dtype=np.float32)
         self._poses: list[np.ndarray] = []
@@ -621,7 +624,18 @@ class LoopDetector:
                     out.append((int(seq), np.asarray(seed, dtype=np.float64)))
             return out
 
-        scans = [self._scans[c.match] for c in cands]
+        # within a run, a stored frame too far from the query's own pose for any registration to pass the
+        # own-pose test is refused unregistered (AliasingFilter.out_of_reach: the same decision, less time)
+        todo = cands
+        if self.aliasing.enabled and pose is not None and self.skip_out_of_reach:
+            todo = []
+            for c in cands:
+                why = filt.out_of_reach(pose, c.match, self._pose_of, v.max_translation)
+                if why is None:
+                    todo.append(c)
+                else:
+                    c.accepted, c.reason = False, why
+        scans = [self._scans[c.match] for c in todo]
         early: dict[tuple[int, bytes], tuple[float, np.ndarray]] = {}
         planned = expected_proposals() if self.aliasing.enabled and v._fast and v.pool is not None else []
         if planned:
@@ -630,8 +644,8 @@ class LoopDetector:
                 self._touch(m)
                 early[(m, np.asarray(t, dtype=np.float64).tobytes())] = r
         else:
-            regs = v.register_many(query, scans) if cands else []
-        for c, reg in zip(cands, regs):
+            regs = v.register_many(query, scans) if todo else []
+        for c, reg in zip(todo, regs):
             self._touch(c.match)
             c.fitness, c.relative_pose = reg.fitness, reg.relative_pose
             c.reason = registration_reason(
@@ -673,6 +687,9 @@ class LoopDetector:
         out = filt.step(frame, pose, cands, alternatives, match_pose, propose, v.max_translation)
         self.last_proposals = cands[len(self.last_candidates) :]
         return out
+
+    def _pose_of(self, m: int) -> np.ndarray | None:
+        return self._poses[m]
 
     def verify_pair(self, query_points: np.ndarray, match: int) -> LoopCandidate:
         """Register a raw scan against stored frame `match` (for re-ranking studies): fitness and pose set."""
