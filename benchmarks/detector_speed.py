@@ -65,11 +65,15 @@ PASSES = {
     "current": {},
     "current+worker": {"workers": 1},
     "current+worker/serial-lanes": {"workers": 1},
+    "current/register-all": {},
+    "current+worker/register-all": {"workers": 1},
 }
 #: passes whose lane-shifted alternatives run one by one in this process (lanes_one_by_one)
 SERIAL_LANES = {"current+worker/serial-lanes"}
 #: passes on the path before the overlap (Verifier._fast = False); the other passes run the current path
 BEFORE = {"previous", "previous2", "before", "before+worker"}
+#: passes that register every candidate, also those the own-pose test rules out unregistered (with --poses)
+REGISTER_ALL = {"current/register-all", "current+worker/register-all"}
 
 
 def lanes_one_by_one(verifier, query, match, t_match_query, settings):
@@ -131,6 +135,7 @@ class Pass:
         self.det = LoopDetector.from_checkpoint(
             args.checkpoint, verify=True, top_k=args.top_k, window=args.window, verifier=self.ver
         )
+        self.det.skip_out_of_reach = name not in REGISTER_ALL
         self.spent = {"describe": 0.0, "prepare": 0.0, "register": 0.0, "lanes": 0.0}
         self.counting = False
         self.wall: list[float] = []
@@ -175,7 +180,7 @@ class Pass:
         self.ver.register_many = timed("register", self.ver.register_many)
         self.ver.register_many_with = timed("register", self.ver.register_many_with)
 
-    def _add(self, points: np.ndarray) -> list:
+    def _add(self, points: np.ndarray, pose: np.ndarray | None = None) -> list:
         """det.add, with the ground removal of before the overlap on the BEFORE passes (they prepare here)."""
         from orchnet.loops import verify
 
@@ -183,15 +188,15 @@ class Pass:
         if self.name in BEFORE:
             verify.remove_ground = remove_ground_rows
         try:
-            return self.det.add(points)
+            return self.det.add(points, pose=pose)
         finally:
             verify.remove_ground = current
 
-    def warm(self, points: np.ndarray) -> None:
+    def warm(self, points: np.ndarray, pose: np.ndarray | None = None) -> None:
         """Add a frame without searching (stored for later frames, nothing registered)."""
         self.det.search = lambda d, frame: []
         try:
-            self._add(points)
+            self._add(points, pose)
         finally:
             del self.det.search
 
@@ -202,13 +207,13 @@ class Pass:
             self.worker_cpu = -pool.cpu_seconds()  # waits until the worker has built every pushed scan
         self.counting = True
 
-    def add(self, points: np.ndarray) -> None:
+    def add(self, points: np.ndarray, pose: np.ndarray | None = None) -> None:
         self._spent_now["pass"] = self
         t0, c0 = time.perf_counter(), time.process_time()
-        out = self._add(points)
+        out = self._add(points, pose)
         self.wall.append(time.perf_counter() - t0)
         self.cpu.append(time.process_time() - c0)
-        self.regs += len(self.det.last_candidates)
+        self.regs += sum(c.fitness is not None for c in self.det.last_candidates)
         self.loops.append([(c.match, c.fitness) for c in out])
         self.decisions.append(
             [
@@ -256,7 +261,7 @@ class Pass:
         }
 
 
-def run(scans: list, args: argparse.Namespace, names: list[str]) -> tuple[dict, int, int]:
+def run(scans: list, args: argparse.Namespace, names: list[str], poses: list | None = None) -> tuple[dict, int, int]:
     """Every pass over the same scans in lockstep (the order rotating per frame, so that a change of
     the machine's load hits every pass alike): {name: result}, the first timed frame, the window."""
     import orchnet.loops.aliasing as aliasing
@@ -283,15 +288,16 @@ def run(scans: list, args: argparse.Namespace, names: list[str]) -> tuple[dict, 
 
     aliasing.lane_alternatives = timed_lanes
     try:
+        poses = poses if poses is not None else [None] * len(scans)
         for i in range(start):
             for p in passes:
-                p.warm(scans[i])
+                p.warm(scans[i], poses[i])
         for p in passes:
             p.start(start)
         for i in range(start, len(scans)):
             k = i % len(passes)
             for p in passes[k:] + passes[:k]:
-                p.add(scans[i])
+                p.add(scans[i], poses[i])
         return {p.name: p.finish() for p in passes}, start, window
     finally:
         aliasing.lane_alternatives = lanes
@@ -343,6 +349,11 @@ def main() -> None:
     ap.add_argument("--top-k", type=int, default=5)
     ap.add_argument("--window", type=int, default=None, help="default: the checkpoint's gt.window")
     ap.add_argument("--passes", nargs="+", default=["previous", "current", "current+worker"], choices=list(PASSES))
+    ap.add_argument(
+        "--poses",
+        action="store_true",
+        help="give add() the dataset's poses (what `orchnet detect --dataset` does): the odometry and own-pose tests",
+    )
     args = ap.parse_args()
 
     from orchnet.data import load_sequence
@@ -365,10 +376,12 @@ def main() -> None:
     args.window = window
     n = min(len(seq), max(args.start, window + 1) + args.frames)
     scans = [seq.scan(i) for i in range(n)]  # read first: disk time is not the detector's
+    poses = [np.asarray(seq.poses[i], dtype=np.float64) for i in range(n)] if args.poses else None
     load0 = os.getloadavg()
     print(f"detector speed on {dataset}, frames 0..{n - 1}, top_k {args.top_k}; {cpu_model()}, {os.cpu_count()} cores")
     print(f"load average at the start {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
-    res, start, window = run(scans, args, args.passes)
+    print(f"  add() {'with the dataset poses' if poses is not None else 'without poses'}")
+    res, start, window = run(scans, args, args.passes, poses)
     first = res[args.passes[0]]
     print(
         f"  {len(first['wall'])} timed add() calls per pass (frames {start}..{n - 1}; frames before {start} stored "
@@ -427,6 +440,24 @@ def main() -> None:
                     f"  {name} / current: every candidate's fitness, pose bits and reason identical on "
                     f"{len(r['wall']) - differ} of {len(r['wall'])} adds"
                 )
+    for name in REGISTER_ALL:
+        skip = name.replace("/register-all", "")
+        if name in res and skip in res:
+            r, a = res[skip], res[name]
+            n = len(r["wall"])
+            agree, with_loops, worst = compare_loops(r["loops"], a["loops"])
+            differ = sum(
+                any(x != y for x, y in zip(dr, da) if x[1] is not None)
+                for dr, da in zip(r["decisions"], a["decisions"])
+            )
+            print(
+                f"  {skip} / {name} (out-of-reach candidates refused unregistered / all registered): wall "
+                f"{1e3 * a['wall'].mean():.1f} -> {1e3 * r['wall'].mean():.1f} ms/add = "
+                f"{a['wall'].sum() / r['wall'].sum():.2f}x faster ({n / a['wall'].sum():.1f} -> "
+                f"{n / r['wall'].sum():.1f} scans/s), {a['regs']} -> {r['regs']} candidates registered; same accepted "
+                f"loops on {agree} of the {with_loops} frames with loops; every registered candidate identical on "
+                f"{n - differ} of {n} adds"
+            )
     load = os.getloadavg()
     print(f"load average now {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     if tmp is not None:
