@@ -320,3 +320,5 @@ def test_verified_proposer_odometry_proposals_keep_proposing_where_the_descripto
     off = make(0)
     assert [len(off.propose(q)[0]) for q in range(8, 30)] == [1] * 4 + [0] * 18
     assert proposal_aliasing(LocalizeConfig(loop_odometry_proposals=2), 3.5).odometry_proposals == 0  # needs the check
+    s = proposal_aliasing(LocalizeConfig(loop_odometry_drift=0.05, loop_odometry_overrule=False), 3.5)
+    assert s.odometry_drift == 0.05 and not s.odometry_overrule

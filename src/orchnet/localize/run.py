@@ -231,6 +231,8 @@ def proposal_aliasing(cfg: LocalizeConfig, row_spacing: float):
         margin=float(cfg.loop_unique_margin) if unique else 0.0,
         odometry=bool(cfg.loop_odometry_check),
         odometry_proposals=int(cfg.loop_odometry_proposals) if cfg.loop_odometry_check else 0,
+        odometry_drift=float(cfg.loop_odometry_drift),
+        odometry_overrule=bool(cfg.loop_odometry_overrule),
         sequence_length=0,
     )
 

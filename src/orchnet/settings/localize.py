@@ -109,6 +109,17 @@ class LocalizeConfig(Section):
         "odometry predict, registered from that pose and judged with the other candidates (the loop detector's "
         "odometry proposals; 0: off)",
     )
+    loop_odometry_drift: float = Field(
+        0.02,
+        ge=0,
+        description="with loop_odometry_check: the share of the odometry path its error may reach (the loop "
+        "detector's odometry_drift; the consistency tolerance is 1 m + this x the path between two proposals)",
+    )
+    loop_odometry_overrule: bool = Field(
+        True,
+        description="with loop_odometry_check: a proposal that agrees with the latest trusted one through the "
+        "odometry needs no uniqueness test (the loop detector's odometry_overrule)",
+    )
     loop_scene_threshold: bool = Field(
         False,
         description="the loop detector's scene-relative fitness threshold (Verifier.scene_threshold from the "
