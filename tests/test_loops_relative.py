@@ -128,12 +128,20 @@ def test_cli_relative_threshold_reaches_the_json_and_bad_values_exit_2(tiny_chec
 
     base = ["detect", "--dataset", str(tiny_orchard["autumn"]), "--checkpoint", str(tiny_checkpoint), "--verify"]
     base += ["--max-frames", "12", "--json", "--no-progress"]
-    off = _orchnet(*base, "--out", str(tmp_path / "off.csv"))  # off by default
+    within = _orchnet(*base, "--out", str(tmp_path / "within.csv"), "--database", str(tmp_path / "db"))
+    assert within.returncode == 0, within.stderr  # within a run with poses: the measured rule by default
+    assert json.loads(within.stdout)["relative_threshold"] == 0.95
+    blind = _orchnet(*base, "--out", str(tmp_path / "blind.csv"), "--odometry", "none")  # no poses: fixed
+    assert blind.returncode == 0, blind.stderr
+    assert json.loads(blind.stdout)["relative_threshold"] == 0.0
+    # against a saved map the fixed threshold, though the database was saved with the rule on
+    query = ["--dataset", str(tiny_orchard["summer"]), "--map", str(tmp_path / "db")]
+    cross = _orchnet(*base[:1], *query, *base[3:], "--out", str(tmp_path / "cross.csv"))
+    assert cross.returncode == 0, cross.stderr
+    assert json.loads(cross.stdout)["relative_threshold"] == 0.0
+    off = _orchnet(*base, "--out", str(tmp_path / "off.csv"), "--relative-threshold", "0")
     assert off.returncode == 0, off.stderr
     assert json.loads(off.stdout)["relative_threshold"] == 0.0
-    on = _orchnet(*base, "--out", str(tmp_path / "on.csv"), "--relative-threshold", "0.95")
-    assert on.returncode == 0, on.stderr
-    assert json.loads(on.stdout)["relative_threshold"] == 0.95
     bad = _orchnet(*base, "--out", str(tmp_path / "bad.csv"), "--relative-threshold", "1.5")
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == ["error: --relative-threshold 1.5: expected a share in [0, 1] (0: off)"]

@@ -234,7 +234,8 @@ def register(app: typer.Typer) -> None:
             None,
             "--relative-threshold",
             help="With --verify: a candidate needs min(threshold, max(0.7, R x the scan's fitness against its own "
-            "scan a metre back) (default 0: the fixed threshold only; 0.95 measured in docs/loops.md).",
+            "scan a metre back) (0: the fixed threshold only; default 0.95 within a run, 0 with --map: measured "
+            "in docs/loops.md).",
         ),
         top_k: int = typer.Option(5, "--top-k", help="Candidates searched (and verified) per scan."),
         index: str = typer.Option("exact", "--index", help="Index: exact, hnsw or ivf (faiss, for large maps)."),
@@ -419,16 +420,25 @@ def _detect(
 
     if database is not None:
         check_database_folder(database, overwrite)  # again, now that the folder is locked
+    from orchnet.loops.aliasing import AliasingSettings, pose_drift_of, row_spacing_of
+
+    seq = load_sequence(dataset, format=format)
+    odo_poses = detect_poses(seq, odometry)  # a bad wheel file fails here, before any work or output
+    if verify and relative_threshold is None:
+        from orchnet.loops.verify import MEASURED_RELATIVE_THRESHOLD
+
+        # within a run with poses the scene-relative rule (the own-pose test keeps two-lane aliases out); across
+        # runs or without poses the fixed threshold, whatever a saved database carries (docs/loops.md,
+        # "Scene-relative fitness")
+        posed = odo_poses is not None and bool(np.isfinite(np.asarray(odo_poses)).all(axis=(1, 2)).any())
+        within = map_db is None and posed
+        relative_threshold = MEASURED_RELATIVE_THRESHOLD if within else 0.0
     verifier = None
     if verify:
         from orchnet.loops.verify import Verifier
 
         given = {"threshold": threshold, "relative_threshold": relative_threshold}
         verifier = Verifier(workers=workers, **{k: v for k, v in given.items() if v is not None})
-    from orchnet.loops.aliasing import AliasingSettings, pose_drift_of, row_spacing_of
-
-    seq = load_sequence(dataset, format=format)
-    odo_poses = detect_poses(seq, odometry)  # a bad wheel file fails here, before any work or output
     n = len(seq) if max_frames is None else min(len(seq), max_frames)
     db_poses = None
     if database is not None and odometry != "dataset":
