@@ -467,14 +467,16 @@ def crop_block(folder: Path) -> str:
 
 
 def detect_block(files: list[Path]) -> str:
-    """docs/loops.md's detect-v3 block: one row per `orchnet detect --json` output (NAME.json: run NAME)."""
+    """docs/loops.md's detect-v3 block: one row per `orchnet detect --json` output (NAME.json: run NAME); the
+    fitness threshold column is the scene-relative rule's factor where it was on, else the fixed threshold."""
 
     def pct(v) -> str:
         return "-" if v is None else f"{100 * v:.1f} %"
 
     lines = [
-        "| run | odometry (drift) | frames | accepted | precision | loop recall (anchors) | pose-wrong | scans/s |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| run | odometry (drift) | fitness threshold | frames | accepted | precision | loop recall (anchors) "
+        "| pose-wrong | scans/s |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for f in files:
         try:
@@ -490,8 +492,10 @@ def detect_block(files: list[Path]) -> str:
         prec = pct(m["precision"]) + (f" ({false} false)" if false else "")
         recall = f"{pct(m['recall'])} ({m['anchors_with_true_loop']:,} / {m['anchors']:,})"
         wrong = m.get("pose_wrong")
+        rel, fixed = d.get("relative_threshold") or 0.0, d.get("threshold")
+        thr = f"relative {rel:g}" if rel else ("-" if fixed is None else f"{fixed:g}")
         lines.append(
-            f"| {f.stem} | {odo} | {d['frames']:,} | {d['accepted']:,} | {prec} | {recall} | "
+            f"| {f.stem} | {odo} | {thr} | {d['frames']:,} | {d['accepted']:,} | {prec} | {recall} | "
             f"{'-' if wrong is None else wrong} | {d['scans_per_s']:.1f} |"
         )
     return "\n".join(lines) + (

@@ -205,6 +205,8 @@ def test_crop_block_copies_the_table_and_names_its_crops(docs_tables, tmp_path):
 def test_detect_block_has_a_row_per_json_with_its_scores(docs_tables, tmp_path):
     d = {
         "odometry": "dataset",
+        "threshold": 0.8,
+        "relative_threshold": 0.0,
         "frames": 1677,
         "accepted": 200,
         "scans_per_s": 5.29,
@@ -222,7 +224,13 @@ def test_detect_block_has_a_row_per_json_with_its_scores(docs_tables, tmp_path):
     (tmp_path / "s1000_cross.json").write_text(json.dumps(d))
     body = docs_tables.detect_block([tmp_path / "s1000_cross.json"])
     row = body.splitlines()[2]
-    assert row == "| s1000_cross | dataset (0) | 1,677 | 200 | 99.0 % (2 false) | 50.0 % (800 / 1,600) | 3 | 5.3 |"
+    assert row == (
+        "| s1000_cross | dataset (0) | 0.8 | 1,677 | 200 | 99.0 % (2 false) | 50.0 % (800 / 1,600) | 3 | 5.3 |"
+    )
+    (tmp_path / "s0_autumn.json").write_text(json.dumps({**d, "relative_threshold": 0.95}))
+    assert "| s0_autumn | dataset (0) | relative 0.95 | 1,677 |" in docs_tables.detect_block(
+        [tmp_path / "s0_autumn.json"]
+    )
     (tmp_path / "bad.json").write_text(json.dumps({**d, "metrics": None}))
     with pytest.raises(SystemExit, match="no metrics"):
         docs_tables.detect_block([tmp_path / "bad.json"])
