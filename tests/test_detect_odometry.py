@@ -227,6 +227,10 @@ def test_pose_drift_follows_the_streamed_poses_through_the_cli(placed, tiny_chec
     assert drift() == 0.0  # the simulated run's poses are RTK fixes
     assert drift("--odometry", "wheel") == default
     assert drift("--pose-drift", "0.01") == 0.01
+    # saving a database: the JSON reports the drift this run used (the database keeps the default)
+    assert drift("--database", str(tmp_path / "db")) == 0.0
+    saved = json.loads((tmp_path / "db" / "detector.json").read_text())["aliasing"]["odometry_drift"]
+    assert saved == default
     # the same run, its meta.yaml no longer saying where the poses come from
     other = copy_dataset(placed, tmp_path / "unknown")
     meta = (other / "meta.yaml").read_text().replace("source: orchnet-sim", "source: elsewhere")

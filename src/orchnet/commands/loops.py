@@ -508,6 +508,7 @@ def _detect(
     if database is not None:
         # the drift belongs to the poses a run streams, and a later --map run sets its own: the map keeps
         # the default, so it does not depend on --odometry
+        run_aliasing = det.aliasing  # what this run used, reported below
         det.set_aliasing(det.aliasing.replace(odometry_drift=AliasingSettings().odometry_drift))
         det.save(database, overwrite=overwrite, lock=False, poses=db_poses)
     part = seq.subset(np.arange(n)) if n < len(seq) else seq
@@ -543,7 +544,7 @@ def _detect(
         "scans_per_s": round(n / seconds, 2),
         "metrics": metrics,
         "database": None if database is None else str(database),
-        "aliasing": det.aliasing.to_dict() if verify else None,
+        "aliasing": (run_aliasing if database is not None else det.aliasing).to_dict() if verify else None,
         "reasons": reasons,
         "loops": [
             {
