@@ -131,10 +131,12 @@ def test_gate_keeps_a_converged_filter_off_a_wrong_lane_burst(world):  # noqa: F
 def test_proposal_aliasing_follows_the_localize_settings():
     s = proposal_aliasing(LocalizeConfig(), 4.2)
     assert s.enabled and s.row_spacing == 4.2 and s.lane_shifts == (1, 2) and s.margin == 0.05
-    assert s.sequence_length == 0 and not s.odometry
+    # the detector's odometry rules (vote, proposals, along-row seeds), without its overrule (docs/localize.md)
+    assert s.sequence_length == 0 and s.odometry and s.odometry_proposals == 1 and not s.odometry_overrule
+    assert s.row_shifts_m == (3.0, 6.0) and s.odometry_drift == 0.02
     s = proposal_aliasing(LocalizeConfig(loop_unique=False, loop_odometry_check=True, loop_lane_shifts=[1]), 3.5)
     assert s.enabled and s.lane_shifts == () and s.margin == 0.0 and s.odometry
-    assert not proposal_aliasing(LocalizeConfig(loop_unique=False), 3.5).enabled
+    assert not proposal_aliasing(LocalizeConfig(loop_unique=False, loop_odometry_check=False), 3.5).enabled
 
 
 @pytest.mark.parametrize(
@@ -214,7 +216,7 @@ def test_verified_proposer_odometry_check_refuses_a_proposal_the_recent_ones_con
         desc = np.eye(n, dtype=np.float32)
         base = DescriptorProposer(desc, poses_to_se2(poses), desc, top_n=1, use_faiss=False)
         scans = lambda i: np.full((10, 3), float(i))  # noqa: E731
-        cfg = LocalizeConfig(loop_unique=False, loop_odometry_check=odometry_check)
+        cfg = LocalizeConfig(loop_unique=False, loop_odometry_check=odometry_check, loop_odometry_proposals=0)
         prop = VerifiedProposer(base, poses, scans, scans, verifier=LaneAt20(), aliasing=proposal_aliasing(cfg, 4.0))
         prop.set_odometry(poses_to_se2(poses) + np.array([100.0, -50.0, 0.0]))  # any odometry frame
         return prop
@@ -319,6 +321,7 @@ def test_verified_proposer_odometry_proposals_keep_proposing_where_the_descripto
     assert on.registrations == len(range(8, 30)) + len(refined)  # the proposals count as registrations
     off = make(0)
     assert [len(off.propose(q)[0]) for q in range(8, 30)] == [1] * 4 + [0] * 18
-    assert proposal_aliasing(LocalizeConfig(loop_odometry_proposals=2), 3.5).odometry_proposals == 0  # needs the check
+    off = LocalizeConfig(loop_odometry_check=False, loop_odometry_proposals=2)
+    assert proposal_aliasing(off, 3.5).odometry_proposals == 0  # needs the check
     s = proposal_aliasing(LocalizeConfig(loop_odometry_drift=0.05, loop_odometry_overrule=False), 3.5)
     assert s.odometry_drift == 0.05 and not s.odometry_overrule

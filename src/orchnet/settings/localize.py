@@ -93,17 +93,17 @@ class LocalizeConfig(Section):
         [1, 2], description="lane-shifted seeds of the uniqueness test, in row spacings (each >= 1)"
     )
     loop_row_shifts_m: list[float] = Field(
-        [],
-        description="along-row shifted seeds of the uniqueness test, metres (the loop detector uses 3 and 6; "
-        "off here: not measured in localisation yet)",
+        [3.0, 6.0],
+        description="along-row shifted seeds of the uniqueness test, metres (the loop detector's for another "
+        "run's map; [] turns them off)",
     )
     loop_odometry_check: bool = Field(
-        False,
+        True,
         description="the loop detector's odometry consistency vote: a proposal must agree, through the "
         "odometry, with at least as many of the recent proposals as it disagrees with",
     )
     loop_odometry_proposals: int = Field(
-        0,
+        1,
         ge=0,
         description="with loop_odometry_check: map frames nearest the pose the latest trusted proposal and the "
         "odometry predict, registered from that pose and judged with the other candidates (the loop detector's "
@@ -116,7 +116,7 @@ class LocalizeConfig(Section):
         "detector's odometry_drift; the consistency tolerance is 1 m + this x the path between two proposals)",
     )
     loop_odometry_overrule: bool = Field(
-        True,
+        False,
         description="with loop_odometry_check: a proposal that agrees with the latest trusted one through the "
         "odometry needs no uniqueness test (the loop detector's odometry_overrule)",
     )
