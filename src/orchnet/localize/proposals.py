@@ -155,7 +155,8 @@ class VerifiedProposer:
     the particle filter already weighs proposals over time (and `orchnet.localize.gate` holds far
     ones back), and its proposals come at resampling steps, not every frame. The odometry test
     applies once `set_odometry` gave the query odometry poses (localize setting
-    `loop_odometry_check`). False turns
+    `loop_odometry_check`), and with `odometry_proposals` the map frame the latest trusted proposal and
+    the odometry predict is registered too (`loop_odometry_proposals`; counted in `registrations`). False turns
     the aliasing tests off (every accepted registration is proposed). `rejections` counts the
     reasons of the refused candidates.
     """
