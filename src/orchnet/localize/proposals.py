@@ -263,7 +263,7 @@ class VerifiedProposer:
         """The aliasing filter's `propose` (orchnet.loops.aliasing.Proposer): the map frames nearest the pose the
         latest trusted proposal and the odometry predict, registered from that pose (the detector's odometry
         proposals, setting `odometry_proposals`), or one given map frame from a given seed."""
-        from orchnet.loops.aliasing import register_from, registration_reason
+        from orchnet.loops.aliasing import nearest_seeds, register_from, registration_reason
         from orchnet.loops.detector import LoopCandidate
 
         v, s = self.verifier, self.aliasing
@@ -282,14 +282,8 @@ class VerifiedProposer:
             if predicted is None:
                 ok = frame is not None and 0 <= frame < len(xyz) and frame not in exclude and seed is not None
                 return [register(int(frame), np.asarray(seed, dtype=np.float64))] if ok else []
-            gap = np.linalg.norm(xyz - np.asarray(predicted)[:3, 3], axis=1)
-            out: list[LoopCandidate] = []
-            for m in np.argsort(gap, kind="stable"):
-                if len(out) >= s.odometry_proposals or not gap[m] <= s.proposal_m:
-                    break
-                if int(m) not in exclude:
-                    out.append(register(int(m), np.linalg.inv(self.db_poses[m]) @ predicted))
-            return out
+            seeds = nearest_seeds(xyz, self.db_poses, predicted, exclude, s.odometry_proposals, s.proposal_m)
+            return [register(m, seed) for m, seed in seeds]
 
         return propose
 

@@ -288,6 +288,32 @@ def row_shift_seeds(t_match_query: np.ndarray, shifts_m: Sequence[float]) -> lis
     return out
 
 
+def nearest_seeds(
+    positions: np.ndarray,
+    poses: Sequence[np.ndarray] | np.ndarray,
+    predicted: np.ndarray,
+    exclude: set,
+    count: int,
+    radius: float,
+    usable: Callable[[int], bool] | None = None,
+) -> list[tuple[int, np.ndarray]]:
+    """The odometry proposals' frames: up to `count` frames nearest `predicted` (4x4, the query's pose in the
+    map frame) within `radius` metres, nearest first, none in `exclude` nor refused by `usable`, each with its
+    seed T_match_query = inv(pose) @ predicted. `positions` (N, 3) may hold non-finite rows (never chosen)."""
+    if len(positions) == 0:
+        return []
+    gap = np.linalg.norm(np.asarray(positions, dtype=np.float64) - np.asarray(predicted)[:3, 3], axis=1)
+    gap[~np.isfinite(gap)] = np.inf
+    out: list[tuple[int, np.ndarray]] = []
+    for m in np.argsort(gap, kind="stable"):
+        if len(out) >= count or not gap[m] <= radius:
+            break
+        if int(m) in exclude or (usable is not None and not usable(int(m))):
+            continue
+        out.append((int(m), np.linalg.inv(poses[m]) @ predicted))
+    return out
+
+
 def shared_fitness(
     verifier: Verifier, query: PreparedScan, match: PreparedScan, t_a: np.ndarray, t_b: np.ndarray
 ) -> tuple[float, float]:

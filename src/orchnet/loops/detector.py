@@ -562,7 +562,7 @@ class LoopDetector:
         The accepted loops are returned (see AliasingFilter.step); the database frames the odometry
         proposes (frames 0 ... end - 1) are registered on the filter's request and join last_candidates.
         """
-        from orchnet.loops.aliasing import lane_alternatives, register_from, registration_reason
+        from orchnet.loops.aliasing import lane_alternatives, nearest_seeds, register_from, registration_reason
 
         cands = list(self.last_candidates)  # step appends the odometry's proposals: last_proposals
         filt, settings = self._filters[mode], self._alternative_settings[mode]
@@ -589,17 +589,11 @@ class LoopDetector:
         def nearest_frames(predicted: np.ndarray, exclude: set) -> list[tuple[int, np.ndarray]]:
             if end <= 0:
                 return []
-            xyz = self._xyz[:end]
-            gap = np.linalg.norm(xyz - predicted[:3, 3], axis=1)
-            gap[~np.isfinite(gap)] = np.inf
-            out: list[tuple[int, np.ndarray]] = []
-            for m in np.argsort(gap, kind="stable"):
-                if len(out) >= self.aliasing.odometry_proposals or not gap[m] <= self.aliasing.proposal_m:
-                    break
-                if int(m) in exclude or self._scans[m] is None:
-                    continue
-                out.append((int(m), np.linalg.inv(self._poses[m]) @ predicted))
-            return out
+            a = self.aliasing
+            usable = lambda m: self._scans[m] is not None  # noqa: E731
+            return nearest_seeds(
+                self._xyz[:end], self._poses, predicted, exclude, a.odometry_proposals, a.proposal_m, usable
+            )
 
         def expected_proposals() -> list[tuple[int, np.ndarray]]:
             # the (frame, seed) registrations filt.step is about to ask propose() for, predicted from the
