@@ -707,16 +707,27 @@ class AliasingFilter:
     ) -> tuple[float, float] | None:
         """(metres between where c's registration and where the stream's own poses put the query, the tolerance),
         or None when the own-pose test does not apply (off, another stream's map, a pose or path unknown)."""
-        s = self.settings
-        if not (s.odometry and s.pose_check and self.same_stream) or c.relative_pose is None:
+        if c.relative_pose is None:
             return None
         p_m = match_pose(c.match)
-        path_m = self._path_at.get(int(c.match))
-        if path_m is None or not (_finite_pose(query_pose) and _finite_pose(p_m) and math.isfinite(path)):
+        tol = self._own_pose_tolerance(query_pose, path, c.match, p_m)
+        if tol is None:
             return None
         here = (p_m @ c.relative_pose)[:3, 3]
-        err = float(np.linalg.norm(here - np.asarray(query_pose)[:3, 3]))
-        return err, s.odometry_tolerance_m + s.odometry_drift * abs(path - path_m)
+        return float(np.linalg.norm(here - np.asarray(query_pose)[:3, 3])), tol
+
+    def _own_pose_tolerance(
+        self, query_pose: np.ndarray | None, path: float, match: int, p_m: np.ndarray | None
+    ) -> float | None:
+        """odometry_tolerance_m + odometry_drift x (path between the match and the query), or None when the
+        own-pose test does not apply (off, another stream's map, a pose or path unknown)."""
+        s = self.settings
+        path_m = self._path_at.get(int(match))
+        if not (s.odometry and s.pose_check and self.same_stream) or path_m is None or not math.isfinite(path):
+            return None
+        if not (_finite_pose(query_pose) and _finite_pose(p_m)):
+            return None
+        return s.odometry_tolerance_m + s.odometry_drift * abs(path - path_m)
 
     def _own_pose_refusals(
         self,
@@ -747,18 +758,16 @@ class AliasingFilter:
         tolerance from the query's own pose is refused whatever its registration: the detector need not
         register it (the decision is the same, without the registration's time).
         """
-        s = self.settings
-        p_m = match_pose(match)
-        path_m = self._path_at.get(int(match))
-        if not (s.odometry and s.pose_check and self.same_stream) or path_m is None or not math.isfinite(reach):
+        if not math.isfinite(reach) or not _finite_pose(query_pose):
             return None
-        if not (_finite_pose(query_pose) and _finite_pose(p_m)):
-            return None
-        path = self._path
+        path = self._path  # what step's _advance will make of it
         if self._last_pose is not None:
             path += float(np.linalg.norm(np.asarray(query_pose)[:3, 3] - self._last_pose[:3, 3]))
+        p_m = match_pose(match)
+        tol = self._own_pose_tolerance(query_pose, path, match, p_m)
+        if tol is None:
+            return None
         gap = float(np.linalg.norm(p_m[:3, 3] - np.asarray(query_pose)[:3, 3]))
-        tol = s.odometry_tolerance_m + s.odometry_drift * abs(path - path_m)
         if gap <= reach + tol:
             return None
         return f"odometry: frame {match} lies {gap:.1f} m from the query by its own poses (> {reach + tol:.2f} m)"
