@@ -505,10 +505,10 @@ def _detect(
     seconds = time.perf_counter() - t0
     with guarded_output_file(out, overwrite=overwrite) as tmp:
         tmp.write_text(loops_csv(accepted))
+    run_aliasing = det.aliasing  # what this run used, reported below (a saved database keeps the default drift)
     if database is not None:
         # the drift belongs to the poses a run streams, and a later --map run sets its own: the map keeps
         # the default, so it does not depend on --odometry
-        run_aliasing = det.aliasing  # what this run used, reported below
         det.set_aliasing(det.aliasing.replace(odometry_drift=AliasingSettings().odometry_drift))
         det.save(database, overwrite=overwrite, lock=False, poses=db_poses)
     part = seq.subset(np.arange(n)) if n < len(seq) else seq
@@ -544,7 +544,7 @@ def _detect(
         "scans_per_s": round(n / seconds, 2),
         "metrics": metrics,
         "database": None if database is None else str(database),
-        "aliasing": (run_aliasing if database is not None else det.aliasing).to_dict() if verify else None,
+        "aliasing": run_aliasing.to_dict() if verify else None,
         "reasons": reasons,
         "loops": [
             {
