@@ -260,7 +260,13 @@ def test_an_open_sequence_proposes_the_frame_it_predicts():
         for q in range(10, 13):  # matches run backwards, 2 frames per query: a lane driven the other way, faster
             f.step(q, None, [_cand(q, 200 - 2 * (q - 10), 0.9, t=_shift(x=0.05 * q))], _none, _no_pose, propose)
         assert asked == []  # nothing open before the sequence is confirmed (at query 12)
+        expected = f.expected_requests(13, None)  # what step is about to ask for, with no state change
+        assert f.expected_requests(13, None)[1] == expected[1]
         out = f.step(13, None, [], lambda _: alias, _no_pose, propose)
+        if on:
+            assert expected[0] is None and expected[1] == 194 and np.allclose(expected[2], _shift(x=0.05 * 12))
+        else:
+            assert expected[1] is None
         if not on:
             assert out == [] and asked == []
             continue
@@ -334,11 +340,13 @@ def test_odometry_proposes_the_database_frame_it_predicts():
         assert asked == []  # no loop yet: nothing to predict from
         junk = _cand(15, 125, 0.95, t=_shift(y=SPACING))  # the descriptor's top-1: elsewhere
         cands = [junk]
+        expected, _, _ = f.expected_requests(15, odo[15])
         out = f.step(15, odo[15], cands, _none, db.get, propose)
         if n == 0:
-            assert asked == [] and len(cands) == 1
+            assert asked == [] and len(cands) == 1 and expected is None
             continue
         ((predicted, exclude),) = asked
+        np.testing.assert_array_equal(expected, predicted)  # the early guess is the very request
         # predicted = offset of the loop at query 10 (D = P_100 @ T @ inv(P_odo10)) applied to the odometry
         offset = db[100] @ np.eye(4) @ np.linalg.inv(odo[10])
         np.testing.assert_allclose(predicted, offset @ odo[15], atol=1e-9)

@@ -452,6 +452,32 @@ class AliasingFilter:
         self._last_pose = np.asarray(pose, dtype=np.float64)
         return self._path
 
+    def _path_after(self, pose: np.ndarray) -> float:
+        """The odometry path length `_advance(pose)` will make of the next query (no state changes)."""
+        path = self._path
+        if self._last_pose is not None:
+            path += float(np.linalg.norm(np.asarray(pose)[:3, 3] - self._last_pose[:3, 3]))
+        return path
+
+    def expected_requests(
+        self, query: int, query_pose: np.ndarray | None
+    ) -> tuple[np.ndarray | None, int | None, np.ndarray | None]:
+        """What `step(query, query_pose, ...)` will ask its proposer for, worked out before it runs (no state
+        changes): (the predicted map pose the odometry proposals are drawn around, or None; the frame an open
+        sequence proposes, or None; the seed T_match_query that frame is registered from, or None).
+
+        A caller may register these early (the detector batches them with the query's candidates); `step`
+        still asks `propose` and decides alone, so a stale guess costs a registration, never a decision.
+        """
+        s = self.settings
+        predicted = None
+        if s.odometry_proposals > 0 and _finite_pose(query_pose):
+            ref = self._reference(query_pose, self._path_after(query_pose))
+            predicted = None if ref is None else ref.predicted
+        frame = self._sequence_frame(query)
+        seed = None if frame is None or self._open_pose is None else np.array(self._open_pose, dtype=np.float64)
+        return predicted, (None if seed is None else frame), seed
+
     def _reference(self, query_pose: np.ndarray | None, path: float) -> _Reference | None:
         """The latest accepted loop's prediction of this query, when its tolerance is below half a row spacing."""
         s, a = self.settings, self._anchor
@@ -760,9 +786,7 @@ class AliasingFilter:
         """
         if not math.isfinite(reach) or not _finite_pose(query_pose):
             return None
-        path = self._path  # what step's _advance will make of it
-        if self._last_pose is not None:
-            path += float(np.linalg.norm(np.asarray(query_pose)[:3, 3] - self._last_pose[:3, 3]))
+        path = self._path_after(query_pose)
         p_m = match_pose(match)
         tol = self._own_pose_tolerance(query_pose, path, match, p_m)
         if tol is None:

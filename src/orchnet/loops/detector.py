@@ -596,26 +596,19 @@ class LoopDetector:
             )
 
         def expected_proposals() -> list[tuple[int, np.ndarray]]:
-            # the (frame, seed) registrations filt.step is about to ask propose() for, predicted from the
-            # filter's state as step reads it (AliasingFilter.step: odometry proposals, then the open
-            # sequence's frame); registered in the candidates' batch, so that a worker shares them. Only a
-            # request with the same frame and seed bits uses the result: a wrong guess costs its time, no more.
-            s, out = self.aliasing, []
+            # the (frame, seed) registrations filt.step is about to ask propose() for
+            # (AliasingFilter.expected_requests: odometry proposals, then the open sequence's frame), registered
+            # in the candidates' batch so that a worker shares them. Only a request with the same frame and seed
+            # bits uses the result: a wrong guess costs its time, no more.
+            out: list[tuple[int, np.ndarray]] = []
             exclude = {c.match for c in cands}
-            try:
-                if s.odometry_proposals > 0 and pose is not None and np.isfinite(pose).all():
-                    last = filt._last_pose
-                    step = 0.0 if last is None else float(np.linalg.norm(pose[:3, 3] - last[:3, 3]))
-                    ref = filt._reference(pose, filt._path + step)
-                    if ref is not None:
-                        out += odometry_plan(ref.predicted, exclude)
-                exclude |= {m for m, _ in out}
-                seq, seed = filt._sequence_frame(frame), filt._open_pose
-            except (AttributeError, TypeError, ValueError):  # the filter's internals changed: nothing more predicted
-                return out
+            predicted, seq, seed = filt.expected_requests(frame, pose)
+            if predicted is not None:
+                out += odometry_plan(predicted, exclude)
+            exclude |= {m for m, _ in out}
             if seq is not None and seed is not None and seq not in exclude and 0 <= seq < end:
                 if self._scans[seq] is not None:
-                    out.append((int(seq), np.asarray(seed, dtype=np.float64)))
+                    out.append((int(seq), seed))
             return out
 
         # within a run, a stored frame too far from the query's own pose for any registration to pass the
