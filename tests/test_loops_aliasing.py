@@ -889,3 +889,103 @@ def test_out_of_reach_candidates_are_refused_unregistered_with_the_same_decision
     assert (
         aliasing.AliasingFilter(aliasing.AliasingSettings()).out_of_reach(seq.poses[5], 0, lambda m: None, 3.0) is None
     )
+
+
+# ---- the map's own frames of the other lanes ---------------------------------------------------
+def _lane_positions(lanes=5, per_lane=20):
+    """Map frames along `lanes` lanes (centres y = k x SPACING), 1 m apart in x; frame = lane * per_lane + i."""
+    return np.array([[float(i), k * SPACING, 0.0] for k in range(lanes) for i in range(per_lane)])
+
+
+def test_map_lane_frames_are_the_nearest_frames_of_the_other_lanes():
+    from orchnet.loops.aliasing import map_lane_frames
+
+    pos = _lane_positions()
+    pose = np.eye(4)  # the match frame's y axis runs across the lanes
+    placed = np.array([7.2, 4 * SPACING + 0.3, 0.0])  # the candidate puts the query in lane 4 near x = 7
+    got = map_lane_frames(pos, placed, pose, SPACING, 20, exclude={4 * 20 + 7})
+    # lanes 3, 2, 1, 0 (k = -1 ... -4), the frame at x = 7 of each; nothing beyond the block on the other side
+    assert got == [(f"lane-{k} map frame {(4 - k) * 20 + 7}", (4 - k) * 20 + 7) for k in (1, 2, 3, 4)]
+    assert map_lane_frames(pos, placed, pose, SPACING, 2, exclude=set()) == got[:2]  # map_lanes bounds k
+    assert map_lane_frames(pos, placed, pose, SPACING, 0, exclude=set()) == []
+    from orchnet.loops.aliasing import AliasingSettings
+
+    assert AliasingSettings().map_lanes == 20 and AliasingSettings.from_dict({"map_lanes": 0}).map_lanes == 0
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ConfigError, match="map_lanes"):
+            AliasingSettings(map_lanes=bad)
+    # a match frame driven the other way (y axis flipped) finds the same frames, with the signs swapped
+    flipped = np.diag([-1.0, -1.0, 1.0, 1.0])
+    assert [m for _, m in map_lane_frames(pos, placed, flipped, SPACING, 20, set())] == [m for _, m in got]
+    # no frame within half a row spacing of the shifted position: no alternative there
+    sparse = pos.copy()
+    sparse[20:40, 1] += 0.6 * SPACING  # lane 1's frames moved off their lane
+    assert all(not (20 <= m < 40) for _, m in map_lane_frames(sparse, placed, pose, SPACING, 20, set()))
+    # non-finite rows and refused frames are never chosen, nor a frame twice
+    holes = pos.copy()
+    holes[3 * 20 + 7] = np.nan
+    got2 = map_lane_frames(holes, placed, pose, SPACING, 20, set(), usable=lambda m: m != 2 * 20 + 7)
+    ms = [m for _, m in got2]
+    assert 3 * 20 + 7 not in ms and 2 * 20 + 7 not in ms and len(ms) == len(set(ms)) == 4
+
+
+def test_a_map_lane_alternative_is_compared_by_where_it_puts_the_query():
+    from orchnet.loops.aliasing import Alternative
+
+    db = {m: _shift(x=float(m % 20), y=(m // 20) * SPACING) for m in range(100)}
+    cand = _cand(5, 87, 0.83)  # lane 4, x = 7
+    other = Alternative(0.86, np.eye(4), "lane-4 map frame 7", match=7)  # the map's lane-0 frame fits better
+    f = _filter(margin=0.05)
+    assert f.step(5, None, [cand], lambda _: [other], db.get) == []
+    assert cand.reason.startswith("lane_alias: lane-4 map frame 7 reaches fitness 0.860")
+    # the same registration relative to a frame at the candidate's own place is no alternative: it agrees
+    cand2 = _cand(6, 87, 0.83)
+    back = Alternative(0.86, np.linalg.inv(db[88]) @ db[87], "lane-1 map frame 88", match=88)
+    assert _filter(margin=0.05).step(6, None, [cand2], lambda _: [back], db.get) == [cand2]
+
+
+def _twin_lanes_world(seed=4):
+    """Lane 0 (rows at y = -1/2, 1/2, 3/2 SPACING, varied trees) and its exact copy four row spacings over."""
+    rng = np.random.default_rng(seed)
+    pts = []
+    for y in (-SPACING / 2, SPACING / 2, 1.5 * SPACING):
+        for x in np.arange(-30.0, 31.0, 1.5):
+            size = rng.uniform(0.5, 1.6)
+            pts.append(_tree_template(rng) * [size, size, 1.0] + [x + rng.normal(0, 0.3), y, 0.0])
+    lane0 = np.concatenate(pts)
+    return np.r_[lane0, lane0 + [0.0, 4 * SPACING, 0.0]]
+
+
+def _near_scan(world, x, y, radius=8.0):
+    p = world - [x, y, 0.0]
+    return p[np.hypot(p[:, 0], p[:, 1]) < radius].astype(np.float32)
+
+
+@pytest.mark.parametrize("map_lanes", [20, 0])
+def test_detector_rejects_a_loop_the_map_holds_in_another_lane_too(tiny_model, map_lanes):
+    """A map of two identical lanes four row spacings apart (beyond the lane shifts): against another run's map
+    the query's loop is refused as a lane alias, whichever of the two the descriptor ranks first; without the
+    map-lane test it is accepted."""
+    from orchnet.loops import LoopDetector
+
+    world = _twin_lanes_world()
+    det = LoopDetector.from_checkpoint(
+        tiny_model,
+        window=0,
+        top_k=1,
+        verify=True,
+        aliasing={"sequence_length": 0, "row_shifts_m": [], "map_lanes": map_lanes, "odometry": False},
+    )
+    for y in (0.0, 4 * SPACING):
+        det.add(_near_scan(world, 0.0, y), pose=_shift(y=y))  # the map, with its poses
+    loops = det.add(_near_scan(world, 0.4, 0.0), mode="query")
+    (c,) = det.last_candidates
+    assert c.fitness > 0.8
+    if map_lanes:
+        assert loops == [] and c.reason.startswith("lane_alias: lane")
+        assert f"map frame {1 - c.match}" in c.reason
+    else:
+        assert loops == [c] and c.reason.startswith("accepted")
+    # within a run the map-lane frames are not registered (the own-pose test or SLAM's gate places a loop there)
+    det.add(_near_scan(world, 0.4, 0.0))
+    assert all("map frame" not in (c.reason or "") for c in det.last_candidates)

@@ -13,7 +13,13 @@ a verified candidate is trusted only after three tests, in this order (each can 
    fitness, and then it tells nothing about where along the row the query is (the detector registers
    these for queries against a map of another run only, unless `row_shifts_within_run`: within one
    run the scene is the same, and in the leafless autumn runs the along-row seeds fit nearly as well
-   as the truth and rejected every loop), and (c) the other
+   as the truth and rejected every loop), (c) for queries against a map of another run whose frames
+   have poses, the map frames of the other lanes (`map_lanes`): the query registered against the map
+   frame nearest each position k row spacings across the lane from where the candidate puts it
+   (k = +-1 ... +-map_lanes, where the map has a frame within half a row spacing). A lane far over
+   is outside what the match scan's lane shifts can stand for (its far field is sparse and occluded),
+   yet an orchard's two edge lanes are mirror images (the block on one side, the neighbouring rows
+   on the other), so the map's own scan of that lane is the alternative; and (d) the other
    candidates of the top-k list that
    place the query somewhere else (more than half a row spacing away when the database frames
    have poses; more than `same_place_frames` frames apart in the database otherwise).
@@ -145,6 +151,7 @@ class AliasingSettings:
     lane_shifts: tuple[int, ...] = (1, 2)
     row_shifts_m: tuple[float, ...] = (3.0, 6.0)
     row_shifts_within_run: bool = False
+    map_lanes: int = 20
     margin: float = 0.05
     same_pose_m: float = 1.0
     same_place_frames: int = 10
@@ -178,6 +185,7 @@ class AliasingSettings:
                 "a list of along-row shifts in metres, each > 0 (empty: off)",
             ),
             "row_shifts_within_run": (isinstance(self.row_shifts_within_run, bool), "true or false"),
+            "map_lanes": (_whole(self.map_lanes, 0), "a whole number of lanes each side >= 0 (0: off)"),
             "margin": (_real(self.margin, 0.0) and self.margin <= 1.0, "a fitness margin in [0, 1]"),
             "same_pose_m": (_real(self.same_pose_m, 0.0, strict=True), "metres > 0"),
             "same_place_frames": (_whole(self.same_place_frames, 0), "a whole number of frames >= 0"),
@@ -285,6 +293,45 @@ def row_shift_seeds(t_match_query: np.ndarray, shifts_m: Sequence[float]) -> lis
             s = np.eye(4)
             s[0, 3] = sign * float(d)
             out.append((f"row{'+' if sign > 0 else '-'}{float(d):g}m", s @ t_match_query))
+    return out
+
+
+def map_lane_frames(
+    positions: np.ndarray,
+    placed: np.ndarray,
+    match_pose: np.ndarray,
+    row_spacing: float,
+    lanes: int,
+    exclude: set,
+    usable: Callable[[int], bool] | None = None,
+) -> list[tuple[str, int]]:
+    """The map frames of the other lanes beside a candidate: [(label, frame)], nearest lanes first.
+
+    `placed` (3,) is where the candidate puts the query in the map, `match_pose` (4x4) the match frame's
+    pose (its y axis runs across the lane). For k = 1 ... `lanes` and both signs, the map frame nearest
+    placed + k x row_spacing along that axis that lies within half a row spacing of it (so it belongs to
+    that lane) and is neither in `exclude` nor refused by `usable`, if any; each frame once. `positions` (N, 3)
+    may hold non-finite rows (never chosen).
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    if len(pos) == 0 or lanes <= 0:
+        return []
+    across = np.asarray(match_pose, dtype=np.float64)[:3, 1]
+    out: list[tuple[str, int]] = []
+    seen = set(exclude)
+    for k in range(1, int(lanes) + 1):
+        for sign in (1, -1):
+            target = np.asarray(placed, dtype=np.float64) + sign * k * row_spacing * across
+            gap = np.linalg.norm(pos[:, :2] - target[:2], axis=1)
+            gap[~np.isfinite(gap)] = np.inf
+            for m in (int(i) for i in np.argsort(gap, kind="stable")):
+                if not gap[m] <= row_spacing / 2:
+                    break
+                if m in seen or (usable is not None and not usable(m)):
+                    continue
+                seen.add(m)
+                out.append((f"lane{'+' if sign > 0 else '-'}{k} map frame {m}", m))
+                break
     return out
 
 
@@ -653,7 +700,17 @@ class AliasingFilter:
         )
         others = self._topk_alternatives(best, [c for c in candidates if id(c) not in off_pose], match_pose)
         alts = [] if overrule or in_lane else alternatives(best)
-        alts = [a for a in alts if not _same_pose(a.relative_pose, best.relative_pose, s.same_pose_m)]
+        here = self._map_position(best, best.match, match_pose)
+
+        def same_place(a: Alternative) -> bool:
+            # a registration that came back to the candidate's own pose is no alternative: a shift of the same
+            # match by its T_match_query, another map frame (a map lane) by where it puts the query in the map
+            if a.match is None:
+                return _same_pose(a.relative_pose, best.relative_pose, s.same_pose_m)
+            there = self._map_position(a, a.match, match_pose)
+            return here is not None and there is not None and float(np.linalg.norm(here - there)) <= s.same_pose_m
+
+        alts = [a for a in alts if not same_place(a)]
         overruled = 0
         if overrule:
             keep = []

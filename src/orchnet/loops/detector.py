@@ -517,6 +517,9 @@ class LoopDetector:
         # within a run the matches are the stream's own earlier frames (the own-pose test); a query's are a map's
         self._filters = {mode: AliasingFilter(a, same_stream=mode != "query") for mode in ADD_MODES}
         within = a if a.row_shifts_within_run or not a.row_shifts_m else a.replace(row_shifts_m=[])
+        if within.map_lanes:
+            # the map-lane frames are another run's; within a run the own-pose test (or SLAM's gate) places a loop
+            within = within.replace(map_lanes=0)
         self._alternative_settings = {mode: a if mode == "query" else within for mode in ADD_MODES}
 
     #: at most this many stored scans keep their registration structures in memory (rebuilt on demand)
@@ -562,7 +565,14 @@ class LoopDetector:
         The accepted loops are returned (see AliasingFilter.step); the database frames the odometry
         proposes (frames 0 ... end - 1) are registered on the filter's request and join last_candidates.
         """
-        from orchnet.loops.aliasing import lane_alternatives, nearest_seeds, register_from, registration_reason
+        from orchnet.loops.aliasing import (
+            Alternative,
+            lane_alternatives,
+            map_lane_frames,
+            nearest_seeds,
+            register_from,
+            registration_reason,
+        )
 
         cands = list(self.last_candidates)  # step appends the odometry's proposals: last_proposals
         filt, settings = self._filters[mode], self._alternative_settings[mode]
@@ -646,7 +656,29 @@ class LoopDetector:
             return kept
 
         def alternatives(c: LoopCandidate) -> list[Any]:
-            return lane_alternatives(v, query, self._scans[c.match], c.relative_pose, settings)
+            out = lane_alternatives(v, query, self._scans[c.match], c.relative_pose, settings)
+            return out + map_lanes(c)
+
+        def map_lanes(c: LoopCandidate) -> list[Any]:
+            # the map's own frames of the other lanes beside where c puts the query (settings.map_lanes; the
+            # query mode's settings only), each registered from scratch, as a descriptor candidate is
+            p_m = self._poses[c.match] if c.match < len(self._poses) else None
+            if settings.map_lanes <= 0 or p_m is None or not np.isfinite(p_m).all() or end <= 0:
+                return []
+            placed = (p_m @ c.relative_pose)[:3, 3]
+            usable = lambda m: m < end and self._scans[m] is not None  # noqa: E731
+            frames = map_lane_frames(
+                self._xyz[:end], placed, p_m, settings.row_spacing, settings.map_lanes, {c.match}, usable
+            )
+            if not frames:
+                return []
+            for _, m in frames:
+                self._touch(m)
+            regs = v.register_many(query, [self._scans[m] for _, m in frames])
+            return [
+                Alternative(fitness=float(r.fitness), relative_pose=r.relative_pose, label=label, match=m)
+                for (label, m), r in zip(frames, regs)
+            ]
 
         def match_pose(m: int) -> np.ndarray | None:
             return self._poses[m]
