@@ -130,3 +130,10 @@ def test_localize_cli_table_and_errors(runs, tmp_path):
     assert code == 2 and "--query-range '5'" in stderr
     code, _, stderr = run_cli(args + ["--overwrite", "--kidnap-at", "500"])
     assert code == 2 and "kidnap_at 500" in stderr
+    # kiss+wheel needs the query run's wheel odometry: refused before any map or descriptor work, one line
+    wheel_args = [a if a != "sim" else "kiss+wheel" for a in args] + ["--overwrite"]
+    code, _, stderr = run_cli(wheel_args)
+    assert code == 2 and "wheel_odometry.txt: wheel odometry not found" in stderr, stderr
+    assert str(runs / "query") in stderr and len(stderr.strip().splitlines()) == 1
+    code, _, stderr = run_cli([a if a != "sim" else "kiss+gps" for a in args] + ["--overwrite"])
+    assert code == 2 and "kiss+gps" in stderr

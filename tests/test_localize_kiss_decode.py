@@ -115,3 +115,30 @@ def test_run_kiss_equals_the_slam_workers_poses_exactly(tiny_orchard):
     streamed = np.concatenate([m[2] for m in pipe.sent if m[0] == "poses"])
     assert [m[1] for m in pipe.sent if m[0] == "poses"] == list(range(0, N, 16))
     np.testing.assert_array_equal(_run(load_sequence(ds, frames="all"), SlamConfig().kiss_deskew), streamed)
+
+
+def test_run_kiss_with_the_wheel_prior_equals_the_slam_workers_kiss_wheel_poses(tiny_orchard):
+    """`localize --odometry kiss+wheel` and `slam --odometry kiss+wheel` guide kiss-icp alike: the same poses, and
+    the wheel motion guess is really used (a wrong prior moves them)."""
+    from orchnet.data import load_sequence
+    from orchnet.data.wheel import read_wheel_odometry
+    from orchnet.localize.odometry import run_kiss
+    from orchnet.settings.slam import SlamConfig
+    from orchnet.slam.run import kiss_settings
+    from orchnet.slam.stream import _worker
+
+    ds = tiny_orchard["autumn"]
+    seq = load_sequence(ds, frames="all")
+    wheel = read_wheel_odometry(ds, len(seq))
+    pipe = _Pipe()
+    _worker(pipe, str(ds), N, kiss_settings(SlamConfig()), wheel, 1)
+    assert pipe.sent[-1][0] == "done", pipe.sent[-1]
+    streamed = np.concatenate([m[2] for m in pipe.sent if m[0] == "poses"])
+    guided = run_kiss(seq, **_settings(SlamConfig().kiss_deskew), stop=N, wheel=wheel)
+    np.testing.assert_array_equal(guided, streamed)
+    stalled = wheel.copy()
+    stalled[:, :] = wheel[0]  # a prior that says the robot never moved
+    moved = run_kiss(seq, **_settings(SlamConfig().kiss_deskew), stop=N, wheel=stalled)
+    assert not np.array_equal(moved, guided)
+    with pytest.raises(Exception, match=r"wheel odometry of shape \(3, 3\)"):
+        run_kiss(seq, **_settings(True), stop=N, wheel=wheel[:3])

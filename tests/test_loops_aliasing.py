@@ -989,3 +989,26 @@ def test_detector_rejects_a_loop_the_map_holds_in_another_lane_too(tiny_model, m
     # within a run the map-lane frames are not registered (the own-pose test or SLAM's gate places a loop there)
     det.add(_near_scan(world, 0.4, 0.0))
     assert all("map frame" not in (c.reason or "") for c in det.last_candidates)
+
+
+@pytest.mark.parametrize("map_lanes", [20, 0])
+def test_localisation_proposer_applies_the_map_lane_test(verifier, map_lanes):
+    """The twin lanes as a localisation map: the descriptor's only proposal is the far twin; with the map-lane
+    test it is refused (the map's own lane-0 frame fits as well), without it proposed."""
+    from orchnet.localize.odometry import poses_to_se2
+    from orchnet.localize.proposals import DescriptorProposer, VerifiedProposer
+    from orchnet.loops.aliasing import AliasingSettings
+
+    world = _twin_lanes_world()
+    db_poses = np.stack([_shift(0.0, 0.0), _shift(0.0, 4 * SPACING)])
+    db_scans = [_near_scan(world, 0.0, 0.0), _near_scan(world, 0.0, 4 * SPACING)]
+    q_scans = [_near_scan(world, 0.4, 0.0)]
+    desc = np.eye(2, dtype=np.float32)
+    base = DescriptorProposer(desc, poses_to_se2(db_poses), desc[1:], top_n=1, use_faiss=False)  # ranks the twin
+    settings = AliasingSettings(sequence_length=0, row_shifts_m=(), map_lanes=map_lanes, odometry=False)
+    p = VerifiedProposer(base, db_poses, db_scans.__getitem__, q_scans.__getitem__, verifier, settings)
+    poses, scores = p.propose(0)
+    if map_lanes:
+        assert len(poses) == 0 and p.rejections == {"lane_alias": 1} and p.lane_registrations == 4 + 1
+    else:
+        assert len(poses) == 1 and scores[0] > 0.8 and p.lane_registrations == 4

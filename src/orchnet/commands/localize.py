@@ -47,7 +47,10 @@ def register(app: typer.Typer) -> None:
             ..., "--checkpoint", help="Trained model (file or run folder) that proposes loops."
         ),
         odometry: Optional[str] = typer.Option(
-            None, "--odometry", help="Odometry: kiss (kiss-icp LiDAR odometry) or sim (noisy reference increments)."
+            None,
+            "--odometry",
+            help="Odometry: kiss (kiss-icp LiDAR odometry), kiss+wheel (kiss-icp guided by the query run's "
+            "wheel_odometry.txt) or sim (noisy reference increments).",
         ),
         init: Optional[str] = typer.Option(
             None, "--init", help="Start: global (unknown start) or known (start at the reference pose)."
@@ -118,6 +121,13 @@ def register(app: typer.Typer) -> None:
                 raise ConfigError(
                     f"kidnap_at {lc.kidnap_at}: expected a frame in 1..{len(query_seq) - 1} of the query run"
                 )
+            if lc.odometry == "kiss+wheel":
+                # the wheel file is read before the map and the descriptors cost anything
+                from orchnet.data.wheel import WHEEL_FILE, read_wheel_odometry
+                from orchnet.localize.odometry import all_sweeps
+
+                full, _ = all_sweeps(query_seq)
+                read_wheel_odometry(Path(full.root) / WHEEL_FILE, len(full))
             # the query run's ground truth scores the proposals (flags > its meta.yaml > paper)
             _, gt = resolve_gt(query_seq.meta, None, r_th, window, warmup)
             grid = load_map(map_file) if map_file is not None else None

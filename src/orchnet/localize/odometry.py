@@ -82,14 +82,23 @@ def simulated_odometry(reference: np.ndarray, cfg: LocalizeConfig, rng: np.rando
     return out
 
 
-def kiss_odometry(seq: ScanSequence, cfg: LocalizeConfig | SlamConfig, progress: bool = False) -> np.ndarray:
+def kiss_odometry(
+    seq: ScanSequence, cfg: LocalizeConfig | SlamConfig, progress: bool = False, wheel: bool = False
+) -> np.ndarray:
     """LiDAR odometry with kiss-icp: (N, 4, 4) poses of seq's frames in the first sweep's frame.
 
     kiss-icp is fed every sweep of the recording (`all_sweeps`), not only seq's frames: on
     decimated frames its constant-velocity guess fails in the headland turns (docs/localize.md).
-    Settings from cfg's kiss_* fields (the localize or the slam section).
+    Settings from cfg's kiss_* fields (the localize or the slam section). `wheel`: the recording's
+    wheel odometry and gyro (wheel_odometry.txt, one line per sweep) replace kiss-icp's
+    constant-velocity guess of each sweep's motion, as in `orchnet slam --odometry kiss+wheel`.
     """
     full, idx = all_sweeps(seq)
+    prior = None
+    if wheel:
+        from orchnet.data.wheel import WHEEL_FILE, read_wheel_odometry
+
+        prior = read_wheel_odometry(Path(full.root) / WHEEL_FILE, len(full))
     poses = run_kiss(
         full,
         max_range=cfg.kiss_max_range,
@@ -99,6 +108,7 @@ def kiss_odometry(seq: ScanSequence, cfg: LocalizeConfig | SlamConfig, progress:
         deskew=cfg.kiss_deskew,
         stop=int(idx[-1]) + 1 if len(idx) else 0,
         progress=progress,
+        wheel=prior,
     )
     return poses[idx]
 
@@ -139,11 +149,14 @@ def run_kiss(
     deskew: bool = True,
     stop: int | None = None,
     progress: bool = False,
+    wheel: np.ndarray | None = None,
 ) -> np.ndarray:
     """kiss-icp over frames 0..stop-1 of seq: (N, 4, 4) sensor poses in the first scan's frame.
 
     `deskew` uses the points' `time` field (motion compensation within the sweep) when the
     format has one; the sweep period comes from `seq.meta["scan_rate_hz"]` (default 10 Hz).
+    `wheel` ((len(seq), 3) planar x, y, yaw, e.g. read_wheel_odometry): each sweep's motion guess is
+    the wheel odometry's motion since the previous sweep instead of kiss-icp's constant velocity.
     """
     from orchnet.utils.optional import require
 
@@ -156,10 +169,17 @@ def run_kiss(
         "max_iterations": int(max_iterations),
         "deskew": bool(deskew),
     }
+    if wheel is not None:
+        import hashlib
+
+        wheel = np.asarray(wheel, dtype=np.float64)
+        if wheel.ndim != 2 or wheel.shape[1] != 3 or len(wheel) < n:
+            raise DataError(f"{seq.root}: wheel odometry of shape {wheel.shape}: expected ({n}, 3) x, y, yaw")
+        settings["wheel"] = hashlib.sha256(np.ascontiguousarray(wheel[:n]).tobytes()).hexdigest()[:20]
     cache = _kiss_cache_path(seq, n, settings)
     if cache is not None and cache.is_file():
         return np.load(cache)
-    poses = _run_kiss(seq, n, settings, progress)
+    poses = _run_kiss(seq, n, settings, progress, wheel)
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(f".{os.getpid()}.tmp.npy")
@@ -196,7 +216,7 @@ def _kiss_cache_path(seq: ScanSequence, n: int, settings: dict) -> Path | None:
     return Path(root) / f"kiss-{hashlib.sha256(key.encode()).hexdigest()[:20]}.npy"
 
 
-def _run_kiss(seq: ScanSequence, n: int, settings: dict, progress: bool) -> np.ndarray:
+def _run_kiss(seq: ScanSequence, n: int, settings: dict, progress: bool, wheel: np.ndarray | None = None) -> np.ndarray:
     """kiss-icp itself over frames 0..n-1 (see run_kiss).
 
     The sweeps are decoded by orchnet.slam.stream.SweepFrames, as SLAM's kiss-icp worker decodes
@@ -207,14 +227,17 @@ def _run_kiss(seq: ScanSequence, n: int, settings: dict, progress: bool) -> np.n
 
     KissICP = require("kiss_icp.kiss_icp", "kiss-icp odometry").KissICP
 
-    from orchnet.slam.stream import SweepFrames, kiss_config
+    from orchnet.slam.stream import SweepFrames, kiss_config, wheel_delta
     from orchnet.utils.progress import track
 
     frames = SweepFrames(seq, bool(settings["deskew"]) and n > 0)
     # one thread: the filters run beside it; threads only contend on small machines
-    odom = KissICP(kiss_config(settings, frames.use_time, threads=1))
+    odom = KissICP(kiss_config({k: v for k, v in settings.items() if k != "wheel"}, frames.use_time, threads=1))
     poses = np.empty((n, 4, 4), dtype=np.float64)
     for i in track(range(n), "kiss-icp odometry", total=n, enabled=progress):
+        if wheel is not None and i > 0:
+            # the wheel and gyro motion since the last sweep replaces the constant-velocity guess (as SLAM's worker)
+            odom.last_delta = wheel_delta(wheel[i - 1], wheel[i])
         odom.register_frame(*frames(i))
         poses[i] = odom.last_pose
     return poses

@@ -247,7 +247,7 @@ class VerifiedProposer:
 
     def _alternatives(self, q):
         """Lane-shifted registrations of a candidate (they need the small_gicp Verifier's structures)."""
-        from orchnet.loops.aliasing import lane_alternatives
+        from orchnet.loops.aliasing import Alternative, lane_alternatives, map_lane_frames
         from orchnet.loops.verify import Verifier
 
         def alts(c):
@@ -255,7 +255,21 @@ class VerifiedProposer:
                 return []  # a stand-in verifier (tests) registers only whole candidates
             out = lane_alternatives(self.verifier, q, self._db(c.match), c.relative_pose, self.aliasing)
             self.lane_registrations += len(out)
-            return out
+            return out + map_lanes(c)
+
+        def map_lanes(c):
+            # the map's own frames of the other lanes beside where c puts the query (the detector's map-lane test)
+            s, p_m = self.aliasing, self.db_poses[c.match]
+            if s.map_lanes <= 0 or not np.isfinite(p_m).all():
+                return []
+            placed = (p_m @ c.relative_pose)[:3, 3]
+            frames = map_lane_frames(self.db_poses[:, :3, 3], placed, p_m, s.row_spacing, s.map_lanes, {c.match})
+            regs = self.verifier.register_many(q, [self._db(m) for _, m in frames]) if frames else []
+            self.lane_registrations += len(frames)
+            return [
+                Alternative(fitness=float(r.fitness), relative_pose=r.relative_pose, label=label, match=m)
+                for (label, m), r in zip(frames, regs)
+            ]
 
         return alts
 

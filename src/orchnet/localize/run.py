@@ -228,6 +228,7 @@ def proposal_aliasing(cfg: LocalizeConfig, row_spacing: float):
         row_spacing=float(row_spacing),
         lane_shifts=tuple(cfg.loop_lane_shifts) if unique else (),
         row_shifts_m=tuple(cfg.loop_row_shifts_m) if unique else (),
+        map_lanes=int(cfg.loop_map_lanes) if unique else 0,
         margin=float(cfg.loop_unique_margin) if unique else 0.0,
         odometry=bool(cfg.loop_odometry_check),
         odometry_proposals=int(cfg.loop_odometry_proposals) if cfg.loop_odometry_check else 0,
@@ -310,8 +311,8 @@ def run_experiment(
     t_map = time.perf_counter() - t0
     reference = poses_to_se2(reference_poses(query_seq))
     t0 = time.perf_counter()
-    if cfg.odometry == "kiss":
-        odom = poses_to_se2(kiss_odometry(query_seq, cfg, progress=progress))
+    if cfg.odometry in ("kiss", "kiss+wheel"):
+        odom = poses_to_se2(kiss_odometry(query_seq, cfg, progress=progress, wheel=cfg.odometry == "kiss+wheel"))
     else:
         odom = simulated_odometry(reference, cfg, np.random.default_rng([cfg.seed, 11]))
     t_odom = time.perf_counter() - t0

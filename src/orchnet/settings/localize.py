@@ -97,6 +97,12 @@ class LocalizeConfig(Section):
         description="along-row shifted seeds of the uniqueness test, metres (the loop detector's for another "
         "run's map; [] turns them off)",
     )
+    loop_map_lanes: int = Field(
+        20,
+        ge=0,
+        description="the loop detector's map-lane test: a verified proposal must also beat the map frames of "
+        "the other lanes, up to this many row spacings either side of where it puts the query (0: off)",
+    )
     loop_odometry_check: bool = Field(
         True,
         description="the loop detector's odometry consistency vote: a proposal must agree, through the "
@@ -168,8 +174,11 @@ class LocalizeConfig(Section):
         True, description="motion compensation from the points' time in the sweep (when the format has it)"
     )
     # --- experiment ---
-    odometry: Literal["kiss", "sim"] = Field(
-        "kiss", description="odometry front end: kiss (kiss-icp on every sweep) or sim (drifting simulated odometry)"
+    odometry: Literal["kiss", "kiss+wheel", "sim"] = Field(
+        "kiss",
+        description="odometry front end: kiss (kiss-icp on every sweep), kiss+wheel (kiss-icp whose motion guess "
+        "is the query run's wheel odometry and gyro, wheel_odometry.txt, as `orchnet slam --odometry kiss+wheel`) "
+        "or sim (drifting simulated odometry)",
     )
     init: Literal["global", "known"] = Field(
         "global", description="start: global (unknown pose) or known (at the reference)"
