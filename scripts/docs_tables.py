@@ -468,14 +468,17 @@ def crop_block(folder: Path) -> str:
 
 def detect_block(files: list[Path]) -> str:
     """docs/loops.md's detect-v3 block: one row per `orchnet detect --json` output (NAME.json: run NAME); the
-    fitness threshold column is the scene-relative rule's factor where it was on, else the fixed threshold."""
+    fitness threshold column is the scene-relative rule's factor where it was on, else the fixed threshold.
+    "pose-wrong" counts loops off the runs' own (GNSS) poses by more than 1 m or 5 degrees (the JSON's
+    metrics); "true" the same against a simulated run's true poses, from NAME.true.json beside it (the
+    output of `python scripts/loop_pose_errors.py NAME.csv --dataset ... --json`; "-" when absent)."""
 
     def pct(v) -> str:
         return "-" if v is None else f"{100 * v:.1f} %"
 
     lines = [
         "| run | odometry (drift) | fitness threshold | frames | accepted | precision | loop recall (anchors) "
-        "| pose-wrong | scans/s |",
+        "| pose-wrong (GNSS / true) | scans/s |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for f in files:
@@ -491,12 +494,18 @@ def detect_block(files: list[Path]) -> str:
         false = m["accepted"] - m["true_positives"]
         prec = pct(m["precision"]) + (f" ({false} false)" if false else "")
         recall = f"{pct(m['recall'])} ({m['anchors_with_true_loop']:,} / {m['anchors']:,})"
-        wrong = m.get("pose_wrong")
+        wrong = "-" if m.get("pose_wrong") is None else str(m["pose_wrong"])
+        true_file = f.with_name(f.stem + ".true.json")
+        if true_file.is_file():
+            try:
+                wrong += f" / {json.loads(true_file.read_text())['pose_wrong']}"
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise SystemExit(f"{true_file}: not a `loop_pose_errors.py --json` output ({exc})") from None
         rel, fixed = d.get("relative_threshold") or 0.0, d.get("threshold")
         thr = f"relative {rel:g}" if rel else ("-" if fixed is None else f"{fixed:g}")
         lines.append(
             f"| {f.stem} | {odo} | {thr} | {d['frames']:,} | {d['accepted']:,} | {prec} | {recall} | "
-            f"{'-' if wrong is None else wrong} | {d['scans_per_s']:.1f} |"
+            f"{wrong} | {d['scans_per_s']:.1f} |"
         )
     return "\n".join(lines) + (
         "\n\n(one `orchnet detect --json` output per row, the file named after the run; copied by "

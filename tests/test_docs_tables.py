@@ -227,6 +227,11 @@ def test_detect_block_has_a_row_per_json_with_its_scores(docs_tables, tmp_path):
     assert row == (
         "| s1000_cross | dataset (0) | 0.8 | 1,677 | 200 | 99.0 % (2 false) | 50.0 % (800 / 1,600) | 3 | 5.3 |"
     )
+    (tmp_path / "s1000_cross.true.json").write_text(json.dumps({"loops": 200, "pose_wrong": 1}))
+    assert "| 3 / 1 | 5.3 |" in docs_tables.detect_block([tmp_path / "s1000_cross.json"])
+    (tmp_path / "s1000_cross.true.json").write_text("{}")
+    with pytest.raises(SystemExit, match="s1000_cross.true.json: not a"):
+        docs_tables.detect_block([tmp_path / "s1000_cross.json"])
     (tmp_path / "s0_autumn.json").write_text(json.dumps({**d, "relative_threshold": 0.95}))
     assert "| s0_autumn | dataset (0) | relative 0.95 | 1,677 |" in docs_tables.detect_block(
         [tmp_path / "s0_autumn.json"]
