@@ -70,3 +70,23 @@ def test_missing_true_poses_is_a_one_line_error(tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "poses_true.txt" in lines[0]
+
+
+def test_labels_count_the_loops_across_a_row_label_boundary(tmp_path):
+    sweeps = [_pose(0.5 * i, 0.0, 0.0) for i in range(12)]
+    run = _run(tmp_path / "run", sweeps, place=[0, 3, 6, 9, 11])
+    (run / "rows.txt").write_text("".join(f"{1 if i < 8 else 6}\n" for i in range(12)))  # sweeps 8.. in the headland
+    true = lambda q, m: np.linalg.inv(sweeps[[0, 3, 6, 9, 11][m]]) @ sweeps[[0, 3, 6, 9, 11][q]]  # noqa: E731
+    loops = [(2, 0, true(2, 0)), (3, 2, true(3, 2) @ _pose(0.2, 0.0, 0.0)), (4, 1, true(4, 1))]
+    args = [sys.executable, str(SCRIPT), str(_csv(tmp_path / "l.csv", loops)), "--dataset", str(run), "--json"]
+    proc = subprocess.run([*args, "--labels"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    # frames 3 and 4 (sweeps 9 and 11) carry label 6: loops 3->2 (1.5 m apart) and 4->1 (4.0 m apart)
+    assert out["label_false"] == 2 and out["pose_wrong"] == 0
+    np.testing.assert_allclose(out["label_false_distance_m"], [1.5, 4.0], atol=1e-9)
+    assert abs(out["label_false_pose_error_max_m"] - 0.2) < 1e-4
+    assert "label_false" not in json.loads(subprocess.run(args, capture_output=True, text=True, timeout=60).stdout)
+    (run / "rows.txt").write_text("1\n2\n")
+    proc = subprocess.run([*args, "--labels"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "rows.txt: 2 lines for 12 sweeps" in proc.stderr
