@@ -190,7 +190,8 @@ def main() -> None:
             f"{r['seconds']:.0f} |"
         )
     if args.json:
-        args.json.write_text(json.dumps({"dataset": str(args.dataset), "sweeps": n, "rows": rows}, indent=1))
+        out = {"dataset": str(args.dataset), "sweeps": n, "place_frames": frames, "path_length_m": length, "rows": rows}
+        args.json.write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

@@ -513,6 +513,30 @@ def detect_block(files: list[Path]) -> str:
     )
 
 
+def peer_block(files: list[Path]) -> str:
+    """The README's peer-slam block: the rows of `python benchmarks/peer_kiss_slam.py ... --json FILE` outputs."""
+    lines = [
+        "| dataset | system | ATE RMSE | share of path | loops accepted | wrong loops | seconds |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for f in files:
+        try:
+            d = json.loads(f.read_text())
+            name, n, length, rows = Path(d["dataset"]).name, d["sweeps"], d["path_length_m"], d["rows"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"{f}: not a `peer_kiss_slam.py --json` output ({exc})") from None
+        for r in rows:
+            lines.append(
+                f"| {name} ({n:,} sweeps, {length:.0f} m) | {r['system']} | {r['ate_m']:.3f} m | "
+                f"{100 * r['ate_m'] / max(length, 1e-9):.2f} % | {r['loops_accepted']} | {r['loops_wrong']} | "
+                f"{r['seconds']:.0f} |"
+            )
+    return "\n".join(lines) + (
+        "\n\n(one `python benchmarks/peer_kiss_slam.py DATASET --json FILE` output per dataset; copied by "
+        "`python scripts/docs_tables.py --peer FILE...`.)\n"
+    )
+
+
 def replace_block(text: str, name: str, body: str) -> str:
     """`text` with the block NAME's body replaced; SystemExit if the markers are missing."""
     pattern = re.compile(
@@ -561,8 +585,12 @@ def main() -> None:
     ap.add_argument("--localize", type=Path, help="folder of `orchnet localize --json` outputs: docs/localize.md block")
     ap.add_argument("--crop", type=Path, help="a scripts/crop_ablation.py --out folder: docs/training.md crop block")
     ap.add_argument("--detect", type=Path, nargs="+", help="`orchnet detect --json` outputs: docs/loops.md block")
+    ap.add_argument("--peer", type=Path, nargs="+", help="peer_kiss_slam.py --json outputs: the README's peer-slam")
     args = ap.parse_args()
     stale = []
+    if args.peer:
+        rewrite_block("README.md", "peer-slam", peer_block(args.peer))
+        return
     if args.detect:
         rewrite_block("docs/loops.md", "detect-v3", detect_block(args.detect))
         return

@@ -239,3 +239,18 @@ def test_detect_block_has_a_row_per_json_with_its_scores(docs_tables, tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({**d, "metrics": None}))
     with pytest.raises(SystemExit, match="no metrics"):
         docs_tables.detect_block([tmp_path / "bad.json"])
+
+
+def test_peer_block_has_a_row_per_system_of_each_json(docs_tables, tmp_path):
+    rows = [
+        {"system": "KISS-SLAM (defaults)", "ate_m": 13.5, "loops_accepted": 0, "loops_wrong": 0, "seconds": 3234.2},
+        {"system": "orchnet slam (kiss)", "ate_m": 0.123, "loops_accepted": 129, "loops_wrong": 0, "seconds": 1664},
+    ]
+    d = {"dataset": "/data/q/autumn", "sweeps": 5827, "place_frames": 1945, "path_length_m": 559.4, "rows": rows}
+    (tmp_path / "peer-autumn.json").write_text(json.dumps(d))
+    body = docs_tables.peer_block([tmp_path / "peer-autumn.json"]).splitlines()
+    assert body[2] == "| autumn (5,827 sweeps, 559 m) | KISS-SLAM (defaults) | 13.500 m | 2.41 % | 0 | 0 | 3234 |"
+    assert body[3] == "| autumn (5,827 sweeps, 559 m) | orchnet slam (kiss) | 0.123 m | 0.02 % | 129 | 0 | 1664 |"
+    (tmp_path / "old.json").write_text(json.dumps({"dataset": "x", "sweeps": 1, "rows": rows}))  # no path length
+    with pytest.raises(SystemExit, match="old.json: not a `peer_kiss_slam.py --json` output"):
+        docs_tables.peer_block([tmp_path / "old.json"])
