@@ -247,7 +247,7 @@ class VerifiedProposer:
 
     def _alternatives(self, q):
         """Lane-shifted registrations of a candidate (they need the small_gicp Verifier's structures)."""
-        from orchnet.loops.aliasing import Alternative, lane_alternatives, map_lane_frames
+        from orchnet.loops.aliasing import lane_alternatives, map_lane_alternatives, map_lane_frames
         from orchnet.loops.verify import Verifier
 
         def alts(c):
@@ -264,12 +264,8 @@ class VerifiedProposer:
                 return []
             placed = (p_m @ c.relative_pose)[:3, 3]
             frames = map_lane_frames(self.db_poses[:, :3, 3], placed, p_m, s.row_spacing, s.map_lanes, {c.match})
-            regs = self.verifier.register_many(q, [self._db(m) for _, m in frames]) if frames else []
             self.lane_registrations += len(frames)
-            return [
-                Alternative(fitness=float(r.fitness), relative_pose=r.relative_pose, label=label, match=m)
-                for (label, m), r in zip(frames, regs)
-            ]
+            return map_lane_alternatives(self.verifier, q, frames, [self._db(m) for _, m in frames])
 
         return alts
 

@@ -335,6 +335,18 @@ def map_lane_frames(
     return out
 
 
+def map_lane_alternatives(
+    verifier: Verifier, query: PreparedScan, frames: Sequence[tuple[str, int]], scans: Sequence[PreparedScan]
+) -> list[Alternative]:
+    """The query registered from scratch against each map-lane frame (`map_lane_frames`; `scans` their prepared
+    scans, in order), as a descriptor candidate is: one Alternative each, its `match` the frame."""
+    regs = verifier.register_many(query, list(scans)) if frames else []
+    return [
+        Alternative(fitness=float(r.fitness), relative_pose=r.relative_pose, label=label, match=m)
+        for (label, m), r in zip(frames, regs)
+    ]
+
+
 def nearest_seeds(
     positions: np.ndarray,
     poses: Sequence[np.ndarray] | np.ndarray,

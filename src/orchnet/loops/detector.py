@@ -566,8 +566,8 @@ class LoopDetector:
         proposes (frames 0 ... end - 1) are registered on the filter's request and join last_candidates.
         """
         from orchnet.loops.aliasing import (
-            Alternative,
             lane_alternatives,
+            map_lane_alternatives,
             map_lane_frames,
             nearest_seeds,
             register_from,
@@ -670,15 +670,9 @@ class LoopDetector:
             frames = map_lane_frames(
                 self._xyz[:end], placed, p_m, settings.row_spacing, settings.map_lanes, {c.match}, usable
             )
-            if not frames:
-                return []
             for _, m in frames:
                 self._touch(m)
-            regs = v.register_many(query, [self._scans[m] for _, m in frames])
-            return [
-                Alternative(fitness=float(r.fitness), relative_pose=r.relative_pose, label=label, match=m)
-                for (label, m), r in zip(frames, regs)
-            ]
+            return map_lane_alternatives(v, query, frames, [self._scans[m] for _, m in frames])
 
         def match_pose(m: int) -> np.ndarray | None:
             return self._poses[m]
