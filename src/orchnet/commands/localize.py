@@ -122,12 +122,10 @@ def register(app: typer.Typer) -> None:
                     f"kidnap_at {lc.kidnap_at}: expected a frame in 1..{len(query_seq) - 1} of the query run"
                 )
             if lc.odometry == "kiss+wheel":
-                # the wheel file is read before the map and the descriptors cost anything
-                from orchnet.data.wheel import WHEEL_FILE, read_wheel_odometry
-                from orchnet.localize.odometry import all_sweeps
+                # the wheel file is checked before the map and the descriptors cost anything
+                from orchnet.localize.odometry import recording_wheel_odometry
 
-                full, _ = all_sweeps(query_seq)
-                read_wheel_odometry(Path(full.root) / WHEEL_FILE, len(full))
+                recording_wheel_odometry(query_seq)
             # the query run's ground truth scores the proposals (flags > its meta.yaml > paper)
             _, gt = resolve_gt(query_seq.meta, None, r_th, window, warmup)
             grid = load_map(map_file) if map_file is not None else None

@@ -94,11 +94,7 @@ def kiss_odometry(
     constant-velocity guess of each sweep's motion, as in `orchnet slam --odometry kiss+wheel`.
     """
     full, idx = all_sweeps(seq)
-    prior = None
-    if wheel:
-        from orchnet.data.wheel import WHEEL_FILE, read_wheel_odometry
-
-        prior = read_wheel_odometry(Path(full.root) / WHEEL_FILE, len(full))
+    prior = recording_wheel_odometry(seq) if wheel else None
     poses = run_kiss(
         full,
         max_range=cfg.kiss_max_range,
@@ -111,6 +107,15 @@ def kiss_odometry(
         wheel=prior,
     )
     return poses[idx]
+
+
+def recording_wheel_odometry(seq: ScanSequence) -> np.ndarray:
+    """(M, 3) x, y, yaw of every sweep of seq's recording (`all_sweeps`), from its wheel_odometry.txt;
+    DataError naming the file when it is missing or does not cover every sweep."""
+    from orchnet.data.wheel import WHEEL_FILE, read_wheel_odometry
+
+    full, _ = all_sweeps(seq)
+    return read_wheel_odometry(Path(full.root) / WHEEL_FILE, len(full))
 
 
 def all_sweeps(seq: ScanSequence) -> tuple[ScanSequence, np.ndarray]:

@@ -323,10 +323,8 @@ def map_lane_frames(
         for sign in (1, -1):
             target = np.asarray(placed, dtype=np.float64) + sign * k * row_spacing * across
             gap = np.linalg.norm(pos[:, :2] - target[:2], axis=1)
-            gap[~np.isfinite(gap)] = np.inf
-            for m in (int(i) for i in np.argsort(gap, kind="stable")):
-                if not gap[m] <= row_spacing / 2:
-                    break
+            near = np.flatnonzero(gap <= row_spacing / 2)  # NaN rows compare False: never chosen
+            for m in (int(i) for i in near[np.argsort(gap[near], kind="stable")]):
                 if m in seen or (usable is not None and not usable(m)):
                     continue
                 seen.add(m)
