@@ -4,7 +4,8 @@
         [--set kiss_max_points_per_voxel=10 ...] [--against-default]
 
 Runs the worker's loop in this process over the first N sweeps, with kiss-icp's register_frame
-taken apart into its steps (motion compensation and range crop, the two voxel downsamplings,
+taken apart into its steps (motion compensation and range crop, the voxel downsamplings (with
+`kiss_ground_voxel_m` the ground's ICP points thinned, as the worker does),
 the adaptive threshold, the point-to-map registration, the local map update) and timed each, plus
 the sweep decoding, both the general reader (scan_fields + kiss_frame) and the worker's
 (SweepFrames). The steps call kiss-icp's own objects in register_frame's order, and the poses are
@@ -27,22 +28,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def profile(dataset: Path, sweeps: int, threads: int, settings: dict) -> dict:
-    from kiss_icp.kiss_icp import KissICP
-    from kiss_icp.voxelization import voxel_down_sample
-
     from orchnet.data import load_sequence
     from orchnet.localize.odometry import all_sweeps, reference_poses
     from orchnet.settings.slam import SlamConfig
     from orchnet.slam.metrics import ate_rmse
-    from orchnet.slam.stream import SweepFrames, kiss_config, kiss_frame, kiss_settings
+    from orchnet.slam.stream import SweepFrames, kiss_frame, kiss_settings, make_kiss
 
     cfg = SlamConfig(**settings)
     ks = kiss_settings(cfg)
     full = load_sequence(dataset, frames="all")
     n = min(sweeps, len(full))
     frames = SweepFrames(full, ks["deskew"])
-    kiss = KissICP(kiss_config(ks, frames.use_time, threads))
-    voxel = kiss.config.mapping.voxel_size
+    kiss = make_kiss(ks, frames.use_time, threads)
     cpu: dict[str, float] = {}
     wall: dict[str, float] = {}
     stamp = [time.process_time(), time.perf_counter()]
@@ -63,10 +60,8 @@ def profile(dataset: Path, sweeps: int, threads: int, settings: dict) -> dict:
         lap("decode: SweepFrames (worker)")
         frame = kiss.preprocessor.preprocess(pts, times, kiss.last_delta)
         lap("kiss: motion compensation + range crop")
-        fine = voxel_down_sample(frame, 0.5 * voxel)
-        lap("kiss: voxel downsample (map points)")
-        source = voxel_down_sample(fine, 1.5 * voxel)
-        lap("kiss: voxel downsample (ICP points)")
+        source, fine = kiss.voxelize(frame)  # kiss-icp's, or the ground-thinning one (kiss_ground_voxel_m)
+        lap("kiss: voxel downsampling (map points, ICP points)")
         sigma = kiss.adaptive_threshold.get_threshold()
         guess = kiss.last_pose @ kiss.last_delta
         lap("kiss: threshold + prediction")

@@ -25,19 +25,18 @@ def _settings(deskew: bool) -> dict:
         "voxel_size": cfg.kiss_voxel_size,
         "max_iterations": cfg.kiss_max_iterations,
         "deskew": cfg.kiss_deskew,
+        "ground_voxel": cfg.kiss_ground_voxel_m,
     }
 
 
 def _poses_through_scan_fields(seq, n: int, settings: dict) -> np.ndarray:
     """kiss-icp fed from the general reader (ScanSequence.scan_fields), the sweep times computed here."""
-    from kiss_icp.kiss_icp import KissICP
-
-    from orchnet.slam.stream import kiss_config
+    from orchnet.slam.stream import make_kiss
 
     period = 1.0 / float(seq.meta.get("scan_rate_hz", 10.0) or 10.0)
     t0 = seq.scan_fields(0)["time"].astype(np.float64)
     use_time = settings["deskew"] and t0.max() > t0.min()
-    odom = KissICP(kiss_config(settings, use_time, threads=1))
+    odom = make_kiss(settings, use_time, threads=1)
     out = np.empty((n, 4, 4))
     for i in range(n):
         f = seq.scan_fields(i)

@@ -102,6 +102,7 @@ def kiss_odometry(
         voxel_size=cfg.kiss_voxel_size,
         max_iterations=cfg.kiss_max_iterations,
         deskew=cfg.kiss_deskew,
+        ground_voxel=cfg.kiss_ground_voxel_m,
         stop=int(idx[-1]) + 1 if len(idx) else 0,
         progress=progress,
         wheel=prior,
@@ -152,6 +153,7 @@ def run_kiss(
     voxel_size: float = 0.5,
     max_iterations: int = 50,
     deskew: bool = True,
+    ground_voxel: float = 0.0,
     stop: int | None = None,
     progress: bool = False,
     wheel: np.ndarray | None = None,
@@ -160,6 +162,7 @@ def run_kiss(
 
     `deskew` uses the points' `time` field (motion compensation within the sweep) when the
     format has one; the sweep period comes from `seq.meta["scan_rate_hz"]` (default 10 Hz).
+    `ground_voxel` (metres, 0: off): the ground's ICP points voxelised this coarse (slam.stream.make_kiss).
     `wheel` ((len(seq), 3) planar x, y, yaw, e.g. read_wheel_odometry): each sweep's motion guess is
     the wheel odometry's motion since the previous sweep instead of kiss-icp's constant velocity.
     """
@@ -174,6 +177,8 @@ def run_kiss(
         "max_iterations": int(max_iterations),
         "deskew": bool(deskew),
     }
+    if ground_voxel > 0:  # off adds no key: the odometry cache of the runs before it stays valid
+        settings["ground_voxel"] = float(ground_voxel)
     if wheel is not None:
         import hashlib
 
@@ -230,14 +235,15 @@ def _run_kiss(seq: ScanSequence, n: int, settings: dict, progress: bool, wheel: 
     """
     from orchnet.utils.optional import require
 
-    KissICP = require("kiss_icp.kiss_icp", "kiss-icp odometry").KissICP
+    require("kiss_icp.kiss_icp", "kiss-icp odometry")
 
-    from orchnet.slam.stream import SweepFrames, kiss_config, wheel_delta
+    from orchnet.slam.stream import SweepFrames, make_kiss, wheel_delta
     from orchnet.utils.progress import track
 
     frames = SweepFrames(seq, bool(settings["deskew"]) and n > 0)
     # one thread: the filters run beside it; threads only contend on small machines
-    odom = KissICP(kiss_config({k: v for k, v in settings.items() if k != "wheel"}, frames.use_time, threads=1))
+    kiss = {k: v for k, v in settings.items() if k != "wheel"}
+    odom = make_kiss({**kiss, "ground_voxel": kiss.get("ground_voxel", 0.0)}, frames.use_time, threads=1)
     poses = np.empty((n, 4, 4), dtype=np.float64)
     for i in track(range(n), "kiss-icp odometry", total=n, enabled=progress):
         if wheel is not None and i > 0:

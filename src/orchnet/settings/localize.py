@@ -173,6 +173,11 @@ class LocalizeConfig(Section):
     kiss_deskew: bool = Field(
         True, description="motion compensation from the points' time in the sweep (when the format has it)"
     )
+    kiss_ground_voxel_m: float = Field(
+        0.0,
+        ge=0,
+        description="kiss-icp: the ground's ICP points voxelised this coarse, metres (0: as kiss-icp, 1.5 voxels)",
+    )
     # --- experiment ---
     odometry: Literal["kiss", "kiss+wheel", "sim"] = Field(
         "kiss",

@@ -40,6 +40,11 @@ class SlamConfig(Section):
         ge=0,
         description="kiss-icp: metres of prediction error a sweep needs to update the adaptive threshold",
     )
+    kiss_ground_voxel_m: float = Field(
+        0.0,
+        ge=0,
+        description="kiss-icp: the ground's ICP points voxelised this coarse, metres (0: as kiss-icp, 1.5 voxels)",
+    )
     kiss_threads: int = Field(
         2, ge=0, description="kiss-icp: registration threads in its worker process (0: one per core)"
     )

@@ -151,6 +151,7 @@ KISS_FIELDS = {
     "convergence": "kiss_convergence",
     "initial_threshold": "kiss_initial_threshold_m",
     "min_motion": "kiss_min_motion_m",
+    "ground_voxel": "kiss_ground_voxel_m",
 }
 
 
@@ -181,16 +182,79 @@ def kiss_config(settings: dict[str, Any], use_time: bool, threads: int) -> Any:
     return k
 
 
+#: ground test of the ICP points (ground_mask): 2-D cells of this many metres ...
+GROUND_CELL_M = 2.0
+#: ... a point within this many metres of its cell's lowest point ...
+GROUND_BAND_M = 0.3
+#: ... in a cell whose lowest point lies within this many metres of the sweep's 2 % height quantile
+GROUND_LOW_M = 1.0
+
+
+def ground_mask(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(N,) bool: which of `points` ((N, 3), sensor frame) lie on the ground seen in `reference` ((M, 3)).
+
+    The ground of a cell of GROUND_CELL_M metres is its lowest reference point, where that point is
+    no more than GROUND_LOW_M above the sweep's 2 % height quantile (a cell seen only through a
+    canopy or a trunk has no ground); a point is ground within GROUND_BAND_M of its cell's ground.
+    A point in a cell without reference points is not ground.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    ref = np.asarray(reference, dtype=np.float64)
+    if len(pts) == 0 or len(ref) == 0:
+        return np.zeros(len(pts), dtype=bool)
+    cells = np.floor(ref[:, :2] / GROUND_CELL_M).astype(np.int64)
+    keys, inv = np.unique(cells, axis=0, return_inverse=True)
+    lowest = np.full(len(keys), np.inf)
+    np.minimum.at(lowest, inv.ravel(), ref[:, 2])
+    lowest[lowest > np.quantile(ref[:, 2], 0.02) + GROUND_LOW_M] = np.inf
+    q = np.floor(pts[:, :2] / GROUND_CELL_M).astype(np.int64)
+    # row-wise lookup of each point's cell among the sorted unique cells
+    kv = keys[:, 0] * (1 << 32) + keys[:, 1]
+    qv = q[:, 0] * (1 << 32) + q[:, 1]
+    pos = np.clip(np.searchsorted(kv, qv), 0, len(kv) - 1)
+    ground = np.where(kv[pos] == qv, lowest[pos], np.inf)
+    return np.isfinite(ground) & (pts[:, 2] - ground < GROUND_BAND_M)
+
+
+def thin_ground_voxelize(kiss: Any, frame: np.ndarray, ground_voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """kiss-icp's voxelize (ICP points at 1.5 voxels, map points at 0.5) with the ground's ICP points at `ground_voxel`.
+
+    The map points are kiss-icp's own; only the ground's share of the ICP points thins out: ground
+    fixes height, roll and pitch, which a few hundred points across the disc hold as well as
+    thousands, while each ICP point costs a nearest-neighbour search in the densest map voxels.
+    """
+    from kiss_icp.voxelization import voxel_down_sample
+
+    voxel = kiss.config.mapping.voxel_size
+    fine = voxel_down_sample(frame, voxel * 0.5)
+    source = voxel_down_sample(fine, voxel * 1.5)
+    g = ground_mask(source, fine)
+    if g.any():
+        source = np.concatenate([source[~g], voxel_down_sample(np.ascontiguousarray(source[g]), ground_voxel)])
+    return source, fine
+
+
+def make_kiss(settings: dict[str, Any], use_time: bool, threads: int) -> Any:
+    """A kiss-icp KissICP from worker settings (missing keys: SlamConfig's defaults), ground thinned when set."""
+    from functools import partial
+
+    from kiss_icp.kiss_icp import KissICP
+
+    odom = KissICP(kiss_config(settings, use_time, threads))
+    ground_voxel = float({**kiss_settings(), **settings}["ground_voxel"])
+    if ground_voxel > 0:
+        odom.voxelize = partial(thin_ground_voxelize, odom, ground_voxel=ground_voxel)
+    return odom
+
+
 def _worker(conn: Any, root: str, n: int, settings: dict[str, Any], wheel: np.ndarray | None, threads: int) -> None:
     """The process body: kiss-icp over sweeps 0..n-1 of the dataset at root; sends ("poses", start, (B, 4, 4))."""
     try:
-        from kiss_icp.kiss_icp import KissICP
-
         from orchnet.data import load_sequence
 
         full = load_sequence(root, frames="all")
         frames = SweepFrames(full, bool({**kiss_settings(), **settings}["deskew"]) and n > 0)
-        odom = KissICP(kiss_config(settings, frames.use_time, threads))
+        odom = make_kiss(settings, frames.use_time, threads)
         t_read = [0.0]
 
         def read(i: int) -> tuple[np.ndarray, np.ndarray]:
