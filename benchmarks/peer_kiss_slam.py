@@ -15,7 +15,10 @@ Both ATEs are RMSE at the place frames after the same rigid SE(3) Umeyama alignm
 than 1 m or 5 degrees off the truth); a KISS-SLAM closure joins two local maps, whose origins (the
 map's first sweep) may lie far apart however right the closure, so only the pose test applies to
 it. `--orchnet-out` reuses a finished `orchnet slam --out` folder (its summary.json) instead of
-running orchnet here; one dataset per call, so each call fits a queue slot.
+running orchnet here; one dataset per call, so each call fits a queue slot. `--peer-from FILE` takes the
+KISS-SLAM row from an earlier `--json` of this script on the same dataset and sweeps (KISS-SLAM's result
+does not depend on orchnet's code: it gets the same decoded sweeps), so a change on orchnet's side is
+compared without running the peer again; the row then names the file it came from.
 """
 
 from __future__ import annotations
@@ -129,6 +132,21 @@ def score_kiss_slam(r: dict, place_idx: np.ndarray, ref_place: np.ndarray, ref_a
     }
 
 
+def earlier_peer_row(file: Path, dataset: Path, sweeps: int) -> dict:
+    """The KISS-SLAM row of an earlier --json of this script for the same dataset and sweeps (SystemExit if not)."""
+    try:
+        old = json.loads(file.read_text())
+        row = next(r for r in old["rows"] if r["system"].startswith("KISS-SLAM"))
+        same = Path(old["dataset"]).resolve() == dataset.resolve() and int(old["sweeps"]) == sweeps
+    except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        raise SystemExit(f"error: {file}: expected a --json of this script with a KISS-SLAM row") from None
+    if not same:
+        raise SystemExit(
+            f"error: {file}: {old['dataset']} ({old['sweeps']} sweeps), this comparison: {dataset} ({sweeps})"
+        )
+    return {**row, "reused_from": str(file)}
+
+
 def main() -> None:
     if len(sys.argv) == 3 and sys.argv[1] == "--worker":
         worker(sys.argv[2])
@@ -141,6 +159,7 @@ def main() -> None:
     ap.add_argument("--odometry", default="kiss", help="orchnet's odometry when run here (kiss or kiss+wheel)")
     ap.add_argument("--wheel", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--peer-from", type=Path, default=None, help="reuse the KISS-SLAM row of an earlier --json")
     args = ap.parse_args()
 
     from orchnet.data import load_sequence
@@ -159,8 +178,11 @@ def main() -> None:
     ref_all = read_poses(true_all) if true_all.is_file() else full.poses
     length = path_length(ref)
     rows = []
-    ks = score_kiss_slam(run_kiss_slam(args.kiss_slam_python, args.dataset, n), idx, ref, ref_all)
-    rows.append({"system": "KISS-SLAM (defaults)", **ks})
+    if args.peer_from is not None:
+        rows.append(earlier_peer_row(args.peer_from, args.dataset, n))
+    else:
+        ks = score_kiss_slam(run_kiss_slam(args.kiss_slam_python, args.dataset, n), idx, ref, ref_all)
+        rows.append({"system": "KISS-SLAM (defaults)", **ks})
     if args.orchnet_out is not None:
         m = json.loads((args.orchnet_out / "summary.json").read_text())
         if m["frames"] != frames:

@@ -526,14 +526,21 @@ def peer_block(files: list[Path]) -> str:
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise SystemExit(f"{f}: not a `peer_kiss_slam.py --json` output ({exc})") from None
         for r in rows:
+            system = r["system"] + (" \\*" if r.get("reused_from") else "")
             lines.append(
-                f"| {name} ({n:,} sweeps, {length:.0f} m) | {r['system']} | {r['ate_m']:.3f} m | "
+                f"| {name} ({n:,} sweeps, {length:.0f} m) | {system} | {r['ate_m']:.3f} m | "
                 f"{100 * r['ate_m'] / max(length, 1e-9):.2f} % | {r['loops_accepted']} | {r['loops_wrong']} | "
                 f"{r['seconds']:.0f} |"
             )
     return "\n".join(lines) + (
         "\n\n(one `python benchmarks/peer_kiss_slam.py DATASET --json FILE` output per dataset; copied by "
         "`python scripts/docs_tables.py --peer FILE...`.)\n"
+        + (
+            "\n\\* the row of an earlier run of the same command on the same dataset (`--peer-from`): the peer's "
+            "result does not depend on orchnet's code.\n"
+            if any(r.get("reused_from") for f in files for r in json.loads(f.read_text())["rows"])
+            else ""
+        )
     )
 
 

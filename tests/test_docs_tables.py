@@ -254,3 +254,26 @@ def test_peer_block_has_a_row_per_system_of_each_json(docs_tables, tmp_path):
     (tmp_path / "old.json").write_text(json.dumps({"dataset": "x", "sweeps": 1, "rows": rows}))  # no path length
     with pytest.raises(SystemExit, match="old.json: not a `peer_kiss_slam.py --json` output"):
         docs_tables.peer_block([tmp_path / "old.json"])
+
+
+def test_peer_rows_reused_from_an_earlier_run_are_marked(docs_tables, tmp_path):
+    spec = importlib.util.spec_from_file_location("peer", REPO / "benchmarks" / "peer_kiss_slam.py")
+    peer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(peer)
+    ds = tmp_path / "q" / "autumn"
+    ds.mkdir(parents=True)
+    rows = [{"system": "KISS-SLAM (defaults)", "ate_m": 0.147, "loops_accepted": 0, "loops_wrong": 0, "seconds": 1177}]
+    old = tmp_path / "peer-old.json"
+    old.write_text(json.dumps({"dataset": str(ds), "sweeps": 5833, "path_length_m": 560.3, "rows": rows}))
+    row = peer.earlier_peer_row(old, ds, 5833)
+    assert row == {**rows[0], "reused_from": str(old)}
+    with pytest.raises(SystemExit, match=r"peer-old.json: .*autumn \(5833 sweeps\), this comparison: .* \(100\)"):
+        peer.earlier_peer_row(old, ds, 100)
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(SystemExit, match="bad.json: expected a --json of this script with a KISS-SLAM row"):
+        peer.earlier_peer_row(tmp_path / "bad.json", ds, 5833)
+    new = tmp_path / "peer-new.json"
+    new.write_text(json.dumps({"dataset": str(ds), "sweeps": 5833, "path_length_m": 560.3, "rows": [row]}))
+    body = docs_tables.peer_block([new])
+    assert "| KISS-SLAM (defaults) \\* | 0.147 m |" in body and "earlier run of the same command" in body
+    assert "earlier run" not in docs_tables.peer_block([old])
