@@ -31,6 +31,9 @@ class LoopEdge:
     distance: float
     accepted: bool = False
     reason: str = ""
+    #: the detector's registration, before orchnet.slam.refine polished it (None: not refined)
+    verified_pose: np.ndarray | None = None
+    refined: bool = False
 
 
 def _gtsam():

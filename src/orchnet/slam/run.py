@@ -16,6 +16,7 @@ from orchnet.errors import ConfigError
 from orchnet.settings.slam import SlamConfig
 from orchnet.slam.odometry import FrontEnd
 from orchnet.slam.posegraph import LoopEdge, PoseGraph
+from orchnet.slam.refine import refine_loop
 from orchnet.slam.stream import kiss_settings
 
 if TYPE_CHECKING:
@@ -84,6 +85,8 @@ def loop_metrics(loops: list[LoopEdge], reference: np.ndarray, r_th: float, cfg:
         "loops_beyond_radius": int(sum(far)),
         "loop_radius_m": r_th,
         "loops_pose_error_max_m": round(max(t for t, _ in errs), 3) if errs else None,
+        "loops_pose_error_rms_m": round(float(np.sqrt(np.mean([t * t for t, _ in errs]))), 3) if errs else None,
+        "loops_refined": int(sum(e.refined for e in acc)),
         "loops_pose_error_over_1m": int(sum(t > 1.0 for t, _ in errs)),
         "loops_rotation_error_max_deg": round(max(r for _, r in errs), 2) if errs else None,
     }
@@ -158,7 +161,7 @@ def run_slam(
             max_t = gated.verifier.max_translation
             gated.keep = lambda m, q: graph.may_accept(m, q, max_t)
             gated.reset_times()
-        t_read, t_graph, t_det = [0.0], 0.0, 0.0
+        t_read, t_graph, t_det, t_refine = [0.0], 0.0, 0.0, 0.0
 
         def read(k: int) -> np.ndarray:
             t = time.thread_time()
@@ -183,15 +186,22 @@ def run_slam(
                 for c in cands:
                     if c.relative_pose is None or int(c.query) < gt.warmup:
                         continue  # unverified candidates, and loops before the warm-up, never enter the graph
-                    graph.offer_loop(
-                        LoopEdge(
-                            query=int(c.query),
-                            match=int(c.match),
-                            relative_pose=np.asarray(c.relative_pose, dtype=np.float64),
-                            fitness=float(c.fitness if c.fitness is not None else 1.0),
-                            distance=float(c.distance),
-                        )
+                    verified = np.asarray(c.relative_pose, dtype=np.float64)
+                    edge = LoopEdge(
+                        query=int(c.query),
+                        match=int(c.match),
+                        relative_pose=verified,
+                        fitness=float(c.fitness if c.fitness is not None else 1.0),
+                        distance=float(c.distance),
+                        verified_pose=verified,
                     )
+                    if cfg.loop_refine_voxel_m > 0:
+                        r = time.perf_counter()
+                        edge.relative_pose, edge.refined = refine_loop(
+                            place.scan(edge.match)[:, :3], pts, verified, voxel=cfg.loop_refine_voxel_m
+                        )
+                        t_refine += time.perf_counter() - r
+                    graph.offer_loop(edge)
                 t_graph += time.perf_counter() - t
         odom = world @ odometry.finish()
         t = time.perf_counter()
@@ -205,7 +215,8 @@ def run_slam(
         {
             "read_place_cpu_s": t_read[0],
             "detector_s": t_det - (sum(gated.times.values()) if gated else 0.0),
-            "graph_s": t_graph,
+            "graph_s": t_graph - t_refine,
+            "refine_s": t_refine,
             "odometry_wait_s": odometry.wait_s,
             **odometry.stats,
         }
@@ -370,6 +381,8 @@ def write_outputs(result: SlamResult, out: str | os.PathLike, cfg: SlamConfig, p
             "accepted": e.accepted,
             "reason": e.reason,
             "relative_pose": e.relative_pose.tolist(),
+            "verified_pose": (e.verified_pose if e.verified_pose is not None else e.relative_pose).tolist(),
+            "refined": e.refined,
         }
         for e in result.loops
     ]
