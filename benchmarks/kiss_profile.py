@@ -1,6 +1,6 @@
 """Where the kiss-icp worker's time goes, per sweep, and what a kiss-icp setting does to speed and ATE.
 
-    python benchmarks/kiss_profile.py Q/summer --sweeps 300 [--threads 1]
+    python benchmarks/kiss_profile.py Q/summer --sweeps 300 [--threads 1]   (--sweeps 0: the whole run)
         [--set kiss_max_points_per_voxel=10 ...] [--against-default]
 
 Runs the worker's loop in this process over the first N sweeps, with kiss-icp's register_frame
@@ -37,7 +37,7 @@ def profile(dataset: Path, sweeps: int, threads: int, settings: dict) -> dict:
     cfg = SlamConfig(**settings)
     ks = kiss_settings(cfg)
     full = load_sequence(dataset, frames="all")
-    n = min(sweeps, len(full))
+    n = len(full) if sweeps <= 0 else min(sweeps, len(full))
     frames = SweepFrames(full, ks["deskew"])
     kiss = make_kiss(ks, frames.use_time, threads)
     cpu: dict[str, float] = {}
@@ -116,7 +116,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset", type=Path)
-    ap.add_argument("--sweeps", type=int, default=300, help="first N sweeps")
+    ap.add_argument("--sweeps", type=int, default=300, help="first N sweeps (0: every sweep of the run)")
     ap.add_argument("--threads", type=int, default=1, help="kiss-icp registration threads")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a SlamConfig kiss_ field")
     ap.add_argument("--against-default", action="store_true", help="also SlamConfig's defaults, first")
