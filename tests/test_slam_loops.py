@@ -192,3 +192,41 @@ def test_streamed_kiss_matches_kiss_in_process(tiny_orchard, tmp_path):
     bad = OdometryStream(tmp_path, 3, kiss_settings(cfg), threads=1)
     with pytest.raises(DataError, match=str(tmp_path)):
         bad.finish()
+
+
+def test_run_slam_refines_loop_edges_from_the_verified_pose_when_asked(tiny_orchard):
+    """loop_refine_voxel_m: the edge is the polished pose, the verified one is kept beside it, and the polish
+    brings loops offset by 0.15 m across the row and 0.5 degrees back towards the truth."""
+    from orchnet.data import load_sequence
+    from orchnet.localize.odometry import reference_poses
+    from orchnet.settings.slam import SlamConfig
+    from orchnet.slam.metrics import relative_pose_error
+    from orchnet.slam.run import run_slam
+
+    ds = tiny_orchard["autumn"]
+    ref = reference_poses(load_sequence(ds))
+    n, window = len(ref), 30
+    pos = ref[:, :3, 3]
+    off = _pose(0.0, 0.15, np.radians(0.5))
+    pairs = {}
+    for k in range(window + 1, n, 6):
+        d = np.linalg.norm(pos[: k - window] - pos[k], axis=1)
+        m = int(np.argmin(d))
+        if d[m] < 3.0:
+            pairs[k] = (m, off)
+    cfg = SlamConfig(odometry="sim", loop_refine_voxel_m=0.2)
+    res = run_slam(ds, cfg=cfg, detector=_TruthDetector(ref, pairs), window=window)
+    assert len(res.loops) == len(pairs) >= 4
+    before = [relative_pose_error(e.verified_pose, ref[e.match], ref[e.query])[0] for e in res.loops]
+    after = [relative_pose_error(e.relative_pose, ref[e.match], ref[e.query])[0] for e in res.loops]
+    assert before == pytest.approx([0.15] * len(before), abs=1e-6)
+    refined = [e.refined for e in res.loops]
+    assert res.metrics["loops_refined"] == sum(e.refined for e in res.loops if e.accepted) >= 1
+    assert np.median(np.array(after)[refined]) < 0.1
+    for e in res.loops:
+        if not e.refined:
+            assert np.array_equal(e.relative_pose, e.verified_pose)
+    # off (the default): the edges are the verified poses
+    plain = run_slam(ds, cfg=SlamConfig(odometry="sim"), detector=_TruthDetector(ref, pairs), window=window)
+    assert plain.metrics["loops_refined"] == 0
+    assert all(np.array_equal(e.relative_pose, e.verified_pose) for e in plain.loops)
