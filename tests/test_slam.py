@@ -129,10 +129,13 @@ def test_cli_slam_sim_odometry_on_tiny(tiny_orchard, tiny_model, tmp_path):
             "200",
             "--top-k",
             "2",
+            "--loop-refine",
+            "0.2",
         ]
     )
     assert code == 0, stderr
     m = json.loads(stdout)
+    assert 0 <= m["loops_refined"] <= m["loops_accepted"]
     for key in ("path_length_m", "ate_odometry_m", "ate_slam_m", "loops_accepted", "loops_wrong", "seconds"):
         assert key in m
     # an untrained model proposes near-random candidates: few or none verify (tests/test_slam_loops.py closes
@@ -153,6 +156,8 @@ def test_cli_slam_sim_odometry_on_tiny(tiny_orchard, tiny_model, tmp_path):
     loops = json.loads((out / "loops.json").read_text())
     used = [e for e in loops if e["accepted"]]
     assert len(used) == m["loops_accepted"]
+    assert sum(e["refined"] for e in used) == m["loops_refined"]
+    assert all(e["refined"] or e["verified_pose"] == e["relative_pose"] for e in loops)
     far = [np.linalg.norm(b[e["query"]] - b[e["match"]]) > m["loop_radius_m"] for e in used]
     assert sum(far) == m["loops_beyond_radius"]
     # wrong: no revisit, or the relative pose more than 1 m / 5 degrees off the truth (from the written files)
@@ -178,6 +183,11 @@ def test_cli_slam_errors(tiny_orchard, tiny_model, tmp_path):
     assert code == 2 and "--odometry" in err and "kiss, kiss+wheel or sim" in err
     code, _, err = run_cli(base + ["--dataset", str(tiny_orchard["autumn"]), "--checkpoint", str(tmp_path / "x.pt")])
     assert code == 2 and "x.pt" in err
+    code, _, err = run_cli(
+        base + ["--dataset", str(tiny_orchard["autumn"]), "--checkpoint", str(tiny_model), "--loop-refine", "-0.2"]
+    )
+    assert code == 2 and "--loop-refine -0.2" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("mine")
     code, _, err = run_cli(

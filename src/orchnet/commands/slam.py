@@ -37,6 +37,12 @@ def register(app: typer.Typer) -> None:
         max_frames: Optional[int] = typer.Option(None, "--max-frames", min=3, help="Only the first N place frames."),
         top_k: Optional[int] = typer.Option(None, "--top-k", min=1, help="Loop candidates verified per frame."),
         seed: int = typer.Option(0, "--seed", min=0, help="Seed of the simulated odometry noise."),
+        loop_refine: Optional[float] = typer.Option(
+            None,
+            "--loop-refine",
+            help="Polish each loop's pose by point-to-plane ICP of the two whole scans at this voxel size, "
+            "metres (e.g. 0.2; default slam.loop_refine_voxel_m, 0: off). docs/localize.md#slam",
+        ),
         r_th: Optional[float] = r_th_option(),
         window: Optional[int] = window_option("Frames excluded before each loop query"),
         warmup: Optional[int] = warmup_option(),
@@ -61,6 +67,10 @@ def register(app: typer.Typer) -> None:
         update = {"odometry": odometry, "seed": seed}
         if top_k is not None:
             update["top_k"] = top_k
+        if loop_refine is not None:
+            if not loop_refine >= 0:
+                raise ConfigError(f"--loop-refine {loop_refine}: expected a voxel size in metres >= 0 (0: off)")
+            update["loop_refine_voxel_m"] = loop_refine
         cfg = SlamConfig(**update)
         check_output_folder(out, overwrite=overwrite)
         with output_lock(out):
