@@ -194,7 +194,8 @@ def main() -> None:
         m = run_slam(args.dataset, cfg=SlamConfig(odometry=args.odometry), max_frames=frames, wheel=args.wheel).metrics
     rows.append(
         {
-            "system": f"orchnet slam ({m['odometry']})",
+            # a run with polished loop edges (orchnet slam --loop-refine) says so
+            "system": f"orchnet slam ({m['odometry']}{', --loop-refine' if m.get('loops_refined') else ''})",
             "ate_m": m["ate_slam_m"],
             "loops_accepted": m["loops_accepted"],
             "loops_wrong": m["loops_wrong"],
