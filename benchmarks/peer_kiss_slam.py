@@ -213,7 +213,14 @@ def main() -> None:
             f"{r['seconds']:.0f} |"
         )
     if args.json:
-        out = {"dataset": str(args.dataset), "sweeps": n, "place_frames": frames, "path_length_m": length, "rows": rows}
+        out = {
+            "dataset": str(args.dataset),
+            "seed": place.meta.get("seed"),  # a simulated run's seed (None for recorded data)
+            "sweeps": n,
+            "place_frames": frames,
+            "path_length_m": length,
+            "rows": rows,
+        }
         args.json.write_text(json.dumps(out, indent=1))
 
 

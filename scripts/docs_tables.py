@@ -523,6 +523,8 @@ def peer_block(files: list[Path]) -> str:
         try:
             d = json.loads(f.read_text())
             name, n, length, rows = Path(d["dataset"]).name, d["sweeps"], d["path_length_m"], d["rows"]
+            if d.get("seed") is not None:
+                name = f"{name}, seed {d['seed']}"
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise SystemExit(f"{f}: not a `peer_kiss_slam.py --json` output ({exc})") from None
         for r in rows:

@@ -277,3 +277,7 @@ def test_peer_rows_reused_from_an_earlier_run_are_marked(docs_tables, tmp_path):
     body = docs_tables.peer_block([new])
     assert "| KISS-SLAM (defaults) \\* | 0.147 m |" in body and "earlier run of the same command" in body
     assert "earlier run" not in docs_tables.peer_block([old])
+    # a simulated run's seed names the run
+    new.write_text(json.dumps({"dataset": str(ds), "seed": 1000, "sweeps": 5833, "path_length_m": 560.3, "rows": rows}))
+    body = docs_tables.peer_block([new])
+    assert "| autumn, seed 1000 (5,833 sweeps, 560 m) | KISS-SLAM (defaults) | 0.147 m |" in body
