@@ -519,6 +519,7 @@ def peer_block(files: list[Path]) -> str:
         "| dataset | system | ATE RMSE | share of path | loops accepted | wrong loops | seconds |",
         "|---|---|---:|---:|---:|---:|---:|",
     ]
+    reused = False
     for f in files:
         try:
             d = json.loads(f.read_text())
@@ -528,6 +529,7 @@ def peer_block(files: list[Path]) -> str:
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise SystemExit(f"{f}: not a `peer_kiss_slam.py --json` output ({exc})") from None
         for r in rows:
+            reused = reused or bool(r.get("reused_from"))
             system = r["system"] + (" \\*" if r.get("reused_from") else "")
             lines.append(
                 f"| {name} ({n:,} sweeps, {length:.0f} m) | {system} | {r['ate_m']:.3f} m | "
@@ -540,7 +542,7 @@ def peer_block(files: list[Path]) -> str:
         + (
             "\n\\* the row of an earlier run of the same command on the same dataset (`--peer-from`): the peer's "
             "result does not depend on orchnet's code.\n"
-            if any(r.get("reused_from") for f in files for r in json.loads(f.read_text())["rows"])
+            if reused
             else ""
         )
     )

@@ -91,19 +91,29 @@ def _small_gicp():
     return require("small_gicp", "geometric verification of loop candidates")
 
 
+def cell_floor(points: np.ndarray, reference: np.ndarray, cell: float) -> np.ndarray:
+    """(N,) height of the lowest `reference` point in each of `points`' `cell` x `cell` metre columns
+    (inf where the column holds no reference point); both non-empty, (K, >=3)."""
+    pi = np.floor(points[:, :2] / cell).astype(np.int64)
+    ri = pi if reference is points else np.floor(reference[:, :2] / cell).astype(np.int64)
+    # per column: ten times faster than min(axis=0) over (N, 2) rows
+    x0, y0 = min(pi[:, 0].min(), ri[:, 0].min()), min(pi[:, 1].min(), ri[:, 1].min())
+    width = int(max(pi[:, 1].max(), ri[:, 1].max())) - y0 + 1
+    # columns indexed densely (a scan's extent over the cell is small), no sort of the keys
+    pkey = (pi[:, 0] - x0) * width + (pi[:, 1] - y0)
+    rkey = pkey if ri is pi else (ri[:, 0] - x0) * width + (ri[:, 1] - y0)
+    zmin = np.full(int(max(pkey.max(), rkey.max())) + 1, np.inf)
+    np.minimum.at(zmin, rkey, reference[:, 2])
+    return zmin[pkey]
+
+
 def remove_ground(points: np.ndarray, cell: float = 2.0, height: float = 0.3) -> np.ndarray:
     """Points more than `height` metres above the lowest point of their `cell` x `cell` metre column.
 
     The ground plane matches under any horizontal shift, so it would inflate the fitness of a wrong
     alignment; trunks, canopies and structures are what tell two places apart.
     """
-    ij = np.floor(points[:, :2] / cell).astype(np.int64)
-    ij -= [ij[:, 0].min(), ij[:, 1].min()]  # per column: ten times faster than min(axis=0) over (N, 2) rows
-    # columns indexed densely (a scan's extent over the cell is small), no sort of the keys
-    key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
-    zmin = np.full(int(key.max()) + 1, np.inf)
-    np.minimum.at(zmin, key, points[:, 2])
-    return points[points[:, 2] > zmin[key] + height]
+    return points[points[:, 2] > cell_floor(points, points, cell) + height]
 
 
 def yaw_matrix(yaw: float) -> np.ndarray:

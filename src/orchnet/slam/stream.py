@@ -198,22 +198,14 @@ def ground_mask(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
     canopy or a trunk has no ground); a point is ground within GROUND_BAND_M of its cell's ground.
     A point in a cell without reference points is not ground.
     """
+    from orchnet.loops.verify import cell_floor
+
     pts = np.asarray(points, dtype=np.float64)
     ref = np.asarray(reference, dtype=np.float64)
     if len(pts) == 0 or len(ref) == 0:
         return np.zeros(len(pts), dtype=bool)
-    cells = np.floor(ref[:, :2] / GROUND_CELL_M).astype(np.int64)
-    keys, inv = np.unique(cells, axis=0, return_inverse=True)
-    lowest = np.full(len(keys), np.inf)
-    np.minimum.at(lowest, inv.ravel(), ref[:, 2])
-    lowest[lowest > np.quantile(ref[:, 2], 0.02) + GROUND_LOW_M] = np.inf
-    q = np.floor(pts[:, :2] / GROUND_CELL_M).astype(np.int64)
-    # row-wise lookup of each point's cell among the sorted unique cells
-    kv = keys[:, 0] * (1 << 32) + keys[:, 1]
-    qv = q[:, 0] * (1 << 32) + q[:, 1]
-    pos = np.clip(np.searchsorted(kv, qv), 0, len(kv) - 1)
-    ground = np.where(kv[pos] == qv, lowest[pos], np.inf)
-    return np.isfinite(ground) & (pts[:, 2] - ground < GROUND_BAND_M)
+    floor = cell_floor(pts, ref, GROUND_CELL_M)
+    return (floor <= np.quantile(ref[:, 2], 0.02) + GROUND_LOW_M) & (pts[:, 2] - floor < GROUND_BAND_M)
 
 
 def thin_ground_voxelize(kiss: Any, frame: np.ndarray, ground_voxel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -223,11 +215,10 @@ def thin_ground_voxelize(kiss: Any, frame: np.ndarray, ground_voxel: float) -> t
     fixes height, roll and pitch, which a few hundred points across the disc hold as well as
     thousands, while each ICP point costs a nearest-neighbour search in the densest map voxels.
     """
+    from kiss_icp.kiss_icp import KissICP
     from kiss_icp.voxelization import voxel_down_sample
 
-    voxel = kiss.config.mapping.voxel_size
-    fine = voxel_down_sample(frame, voxel * 0.5)
-    source = voxel_down_sample(fine, voxel * 1.5)
+    source, fine = KissICP.voxelize(kiss, frame)  # kiss-icp's own two downsamplings
     g = ground_mask(source, fine)
     if g.any():
         source = np.concatenate([source[~g], voxel_down_sample(np.ascontiguousarray(source[g]), ground_voxel)])
