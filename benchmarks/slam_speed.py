@@ -1,7 +1,7 @@
 """`orchnet slam` end to end: sweeps per second and each stage's time, the previous serial pipeline beside it.
 
     python benchmarks/slam_speed.py Q/summer --sweeps 1000 [--odometry kiss] [--no-previous]
-        [--kiss-threads 1 2] [--set kiss_max_points_per_voxel=10 ...]
+        [--kiss-threads 1 2] [--set kiss_max_points_per_voxel=10 ...] [--baseline kiss_grid_icp=false ...]
 
 Runs the first N sweeps (the place frames among them) twice in this process: first the previous
 implementation (kiss-icp over every sweep, then the place frames through the loop detector and the
@@ -13,7 +13,10 @@ prints), the ratio, and both runs' ATE and loops, so a speed-up that changed the
 
 The previous pipeline keeps the kiss-icp settings it had (PREVIOUS_KISS); `--set FIELD=VALUE` changes
 the current one's SlamConfig (e.g. kiss_voxel_size=1.2), validated: a bad value is one "error: " line
-and exit 2. ORCHNET_KISS_CACHE is ignored (unset for the run).
+and exit 2. `--baseline FIELD=VALUE` adds one current run with those settings on top of --set, first,
+and prints every other current run's speed as a ratio against it (e.g. kiss_grid_icp=false: kiss-icp's
+own closest-point search against orchnet's grid search, same pipeline otherwise). ORCHNET_KISS_CACHE is
+ignored (unset for the run).
 """
 
 from __future__ import annotations
@@ -218,19 +221,43 @@ def main() -> None:
     ap.add_argument("--kiss-threads", type=int, nargs="+", default=[2], help="one current run per value")
     ap.add_argument("--no-previous", action="store_true", help="only the current pipeline")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a SlamConfig field, repeatable")
+    ap.add_argument(
+        "--baseline",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="one more current run with these settings, first; the others are compared with it",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
 
     settings = checked_inputs(args.dataset, args.set)
+    base_settings = {**settings, **checked_inputs(args.dataset, args.baseline)} if args.baseline else None
     os.environ.pop("ORCHNET_KISS_CACHE", None)
     frames = place_frames_before(args.dataset, args.sweeps or None)
     rows = []
     if not args.no_previous:
         rows.append(previous(args.dataset, frames, "kiss"))
         show(rows[-1])
+    base = None
+    if base_settings is not None:
+        base = current(args.dataset, frames, args.odometry, args.wheel, args.kiss_threads[0], base_settings)
+        base["impl"] = "baseline: " + base["impl"]
+        show(base)
     for th in args.kiss_threads:
         rows.append(current(args.dataset, frames, args.odometry, args.wheel, th, settings))
         show(rows[-1])
+        if base is not None:
+            b = rows[-1]
+            kiss = "kiss-icp (worker process)"
+            print(
+                f"\n{b['impl']} vs the baseline: {base['wall_s'] / b['wall_s']:.2f}x the sweeps/s "
+                f"(kiss-icp worker {base['stages_s'][kiss] / max(b['stages_s'][kiss], 1e-9):.2f}x); "
+                f"accepted loops identical: {base['accepted_pairs'] == b['accepted_pairs']}; ATE odometry "
+                f"{base['ate_odometry_m']:.6f} -> {b['ate_odometry_m']:.6f} m, SLAM {base['ate_slam_m']:.6f} -> "
+                f"{b['ate_slam_m']:.6f} m",
+                flush=True,
+            )
     for b in rows[1:] if not args.no_previous else []:
         a = rows[0]
         same = a["accepted_pairs"] == b["accepted_pairs"]
@@ -240,7 +267,7 @@ def main() -> None:
             f"({len(set(map(tuple, a['accepted_pairs'])) & set(map(tuple, b['accepted_pairs'])))} in common)"
         )
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1, default=str))
+        args.json.write_text(json.dumps(([base] if base is not None else []) + rows, indent=1, default=str))
 
 
 if __name__ == "__main__":

@@ -100,7 +100,7 @@ def test_run_kiss_off_stays_kiss_icp_whatever_the_default(monkeypatch, tiny_orch
 
     monkeypatch.setattr(stream, "kiss_settings", lambda cfg=None: {**_defaults(), "ground_voxel": 6.0})
     seq = load_sequence(tiny_orchard["autumn"], frames="all")
-    got = run_kiss(seq, voxel_size=1.0, deskew=False, ground_voxel=0.0, stop=6)
+    got = run_kiss(seq, voxel_size=1.0, deskew=False, ground_voxel=0.0, grid_icp=False, stop=6)
     ref = KissICP(kiss_config_plain())
     want = []
     frames = stream.SweepFrames(seq, False)
@@ -108,7 +108,7 @@ def test_run_kiss_off_stays_kiss_icp_whatever_the_default(monkeypatch, tiny_orch
         ref.register_frame(*frames(i))
         want.append(ref.last_pose.copy())
     np.testing.assert_array_equal(got, np.stack(want))
-    thinned = run_kiss(seq, voxel_size=1.0, deskew=False, ground_voxel=6.0, stop=6)
+    thinned = run_kiss(seq, voxel_size=1.0, deskew=False, ground_voxel=6.0, grid_icp=False, stop=6)
     assert not np.array_equal(thinned, got)  # the setting reaches kiss-icp
 
 

@@ -103,6 +103,7 @@ def kiss_odometry(
         max_iterations=cfg.kiss_max_iterations,
         deskew=cfg.kiss_deskew,
         ground_voxel=cfg.kiss_ground_voxel_m,
+        grid_icp=cfg.kiss_grid_icp,
         stop=int(idx[-1]) + 1 if len(idx) else 0,
         progress=progress,
         wheel=prior,
@@ -154,6 +155,7 @@ def run_kiss(
     max_iterations: int = 50,
     deskew: bool = True,
     ground_voxel: float = 0.0,
+    grid_icp: bool = True,
     stop: int | None = None,
     progress: bool = False,
     wheel: np.ndarray | None = None,
@@ -163,6 +165,8 @@ def run_kiss(
     `deskew` uses the points' `time` field (motion compensation within the sweep) when the
     format has one; the sweep period comes from `seq.meta["scan_rate_hz"]` (default 10 Hz).
     `ground_voxel` (metres, 0: off): the ground's ICP points voxelised this coarse (slam.stream.make_kiss).
+    `grid_icp`: kiss-icp's ICP with orchnet.slam.grid_icp's closest-point search (the same poses, faster);
+    False runs kiss-icp's own.
     `wheel` ((len(seq), 3) planar x, y, yaw, e.g. read_wheel_odometry): each sweep's motion guess is
     the wheel odometry's motion since the previous sweep instead of kiss-icp's constant velocity.
     """
@@ -179,6 +183,8 @@ def run_kiss(
     }
     if ground_voxel > 0:  # off adds no key: the odometry cache of the runs before it stays valid
         settings["ground_voxel"] = float(ground_voxel)
+    if not grid_icp:  # the same poses either way: only the non-default search adds a key
+        settings["grid_icp"] = False
     if wheel is not None:
         import hashlib
 
@@ -243,7 +249,11 @@ def _run_kiss(seq: ScanSequence, n: int, settings: dict, progress: bool, wheel: 
     frames = SweepFrames(seq, bool(settings["deskew"]) and n > 0)
     # one thread: the filters run beside it; threads only contend on small machines
     kiss = {k: v for k, v in settings.items() if k != "wheel"}
-    odom = make_kiss({**kiss, "ground_voxel": kiss.get("ground_voxel", 0.0)}, frames.use_time, threads=1)
+    odom = make_kiss(
+        {**kiss, "ground_voxel": kiss.get("ground_voxel", 0.0), "grid_icp": kiss.get("grid_icp", True)},
+        frames.use_time,
+        threads=1,
+    )
     poses = np.empty((n, 4, 4), dtype=np.float64)
     for i in track(range(n), "kiss-icp odometry", total=n, enabled=progress):
         if wheel is not None and i > 0:

@@ -178,6 +178,11 @@ class LocalizeConfig(Section):
         ge=0,
         description="kiss-icp: the ground's ICP points voxelised this coarse, metres (0: as kiss-icp, 1.5 voxels)",
     )
+    kiss_grid_icp: bool = Field(
+        True,
+        description="kiss-icp: its ICP with orchnet's voxel-grid closest-point search (same poses, faster); "
+        "false: kiss-icp's own search",
+    )
     # --- experiment ---
     odometry: Literal["kiss", "kiss+wheel", "sim"] = Field(
         "kiss",

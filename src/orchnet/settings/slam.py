@@ -45,6 +45,11 @@ class SlamConfig(Section):
         ge=0,
         description="kiss-icp: the ground's ICP points voxelised this coarse, metres (0: as kiss-icp, 1.5 voxels)",
     )
+    kiss_grid_icp: bool = Field(
+        True,
+        description="kiss-icp: its ICP with orchnet's voxel-grid closest-point search (same poses, faster); "
+        "false: kiss-icp's own search",
+    )
     kiss_threads: int = Field(
         2, ge=0, description="kiss-icp: registration threads in its worker process (0: one per core)"
     )

@@ -152,6 +152,7 @@ KISS_FIELDS = {
     "initial_threshold": "kiss_initial_threshold_m",
     "min_motion": "kiss_min_motion_m",
     "ground_voxel": "kiss_ground_voxel_m",
+    "grid_icp": "kiss_grid_icp",
 }
 
 
@@ -226,15 +227,31 @@ def thin_ground_voxelize(kiss: Any, frame: np.ndarray, ground_voxel: float) -> t
 
 
 def make_kiss(settings: dict[str, Any], use_time: bool, threads: int) -> Any:
-    """A kiss-icp KissICP from worker settings (missing keys: SlamConfig's defaults), ground thinned when set."""
+    """A kiss-icp KissICP from worker settings (missing keys: SlamConfig's defaults).
+
+    The ground's ICP points are thinned when `ground_voxel` is set, and with `grid_icp` (the default)
+    the registration is orchnet.slam.grid_icp's: kiss-icp's ICP with a faster closest-point search,
+    the same poses (kiss-icp's own search stays as the fallback for a map too large for a grid).
+    """
     from functools import partial
 
     from kiss_icp.kiss_icp import KissICP
 
+    s = {**kiss_settings(), **settings}
     odom = KissICP(kiss_config(settings, use_time, threads))
-    ground_voxel = float({**kiss_settings(), **settings}["ground_voxel"])
-    if ground_voxel > 0:
-        odom.voxelize = partial(thin_ground_voxelize, odom, ground_voxel=ground_voxel)
+    if float(s["ground_voxel"]) > 0:
+        odom.voxelize = partial(thin_ground_voxelize, odom, ground_voxel=float(s["ground_voxel"]))
+    if bool(s["grid_icp"]):
+        from orchnet.slam.grid_icp import GridRegistration
+
+        c = odom.config
+        odom.registration = GridRegistration(
+            c.mapping.voxel_size,
+            c.registration.max_num_iterations,
+            c.registration.convergence_criterion,
+            threads=threads,
+            fallback=odom.registration,
+        )
     return odom
 
 
