@@ -129,7 +129,33 @@ def test_registration_gives_kiss_icps_pose():
     # an empty map returns the guess, as kiss-icp does
     empty = VoxelHashMap(voxel_size=1.0, max_distance=30.0, max_points_per_voxel=20)
     g = _pose(0.1, (1.0, 2.0, 0.0))
-    np.testing.assert_array_equal(ours.align_points_to_map(sweep, empty, g, 3.0, 1.0), g)
+    np.testing.assert_allclose(ours.align_points_to_map(sweep, empty, g, 3.0, 1.0), g, atol=1e-15)
+
+
+def test_poses_stay_rotations_kiss_icp_accepts():
+    """A guess off orthogonal by rounding (as thousands of chained sweeps give) comes back a rotation."""
+    from kiss_icp.mapping import VoxelHashMap
+
+    from orchnet.slam.grid_icp import GridRegistration, unit_rotation
+
+    rng = np.random.default_rng(4)
+    for yaw in (0.3, 2.9, -3.1):  # the quaternion's largest part w, then x/y/z (yaw near pi)
+        r = _pose(yaw, (0, 0, 0))[:3, :3] @ _pose(0.0, (0, 0, 0))[:3, :3]
+        bent = r + rng.normal(0, 1e-9, (3, 3))
+        u = unit_rotation(bent)
+        np.testing.assert_allclose(u @ u.T, np.eye(3), atol=1e-15)
+        np.testing.assert_allclose(u, r, atol=1e-8)
+        assert np.linalg.det(u) > 0
+    flip = np.diag([1.0, -1.0, -1.0])  # a half turn about x: trace -1
+    np.testing.assert_allclose(unit_rotation(flip), flip, atol=1e-15)
+    scene = _scene(rng)
+    local_map = VoxelHashMap(voxel_size=1.0, max_distance=30.0, max_points_per_voxel=20)
+    local_map.update(scene, np.eye(4))
+    guess = _pose(0.02, (0.1, 0.0, 0.0))
+    guess[:3, :3] += 5e-9  # far beyond what kiss-icp accepts as a rotation
+    pose = GridRegistration(1.0, 50, 1e-4).align_points_to_map(scene[::5], local_map, guess, 3.0, 1.0)
+    np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-14)
+    local_map.update(scene[::7], pose)  # kiss-icp's map takes it (it raises on a matrix that is not a rotation)
 
 
 def test_kiss_icp_with_the_grid_follows_kiss_icp_on_simulated_sweeps(tiny_orchard):

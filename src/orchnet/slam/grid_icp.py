@@ -261,6 +261,44 @@ def _icp(
     return t_icp, it
 
 
+def unit_rotation(r: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation through its normalised unit quaternion, as Sophus stores one (kiss-icp converts every
+    pose it is given so, and refuses a matrix that is not orthogonal to ~1e-10)."""
+    m = np.asarray(r, dtype=np.float64)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    q = np.empty(4)  # x, y, z, w
+    if tr > 0:
+        t = np.sqrt(tr + 1.0)
+        q[3] = 0.5 * t
+        t = 0.5 / t
+        q[0], q[1], q[2] = (m[2, 1] - m[1, 2]) * t, (m[0, 2] - m[2, 0]) * t, (m[1, 0] - m[0, 1]) * t
+    else:
+        i = 0
+        if m[1, 1] > m[0, 0]:
+            i = 1
+        if m[2, 2] > m[i, i]:
+            i = 2
+        j, k = (i + 1) % 3, (i + 2) % 3
+        t = np.sqrt(m[i, i] - m[j, j] - m[k, k] + 1.0)
+        q[i] = 0.5 * t
+        t = 0.5 / t
+        q[3], q[j], q[k] = (m[k, j] - m[j, k]) * t, (m[j, i] + m[i, j]) * t, (m[k, i] + m[i, k]) * t
+    x, y, z, w = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _unit_pose(t: np.ndarray) -> np.ndarray:
+    out = np.array(t, dtype=np.float64)
+    out[:3, :3] = unit_rotation(out[:3, :3])
+    return out
+
+
 class MapGrid:
     """A kiss-icp local map's points sorted into a dense voxel grid (the voxels kiss-icp files them under).
 
@@ -330,7 +368,7 @@ class GridRegistration:
         """The pose of the sweep whose ICP points are `points` (sensor frame), as kiss-icp's registration."""
         import numba
 
-        guess = np.asarray(initial_guess, dtype=np.float64)
+        guess = _unit_pose(initial_guess)  # as kiss-icp's conversion to Sophus
         if voxel_map.empty():
             return guess
         grid = MapGrid(voxel_map.point_cloud(), self.voxel_size)
@@ -352,4 +390,4 @@ class GridRegistration:
             self.convergence_criterion,
             _SHIFTS,
         )
-        return t_icp @ guess
+        return _unit_pose(t_icp @ guess)  # rounding over thousands of sweeps must not un-orthogonalise it
