@@ -126,6 +126,12 @@ def test_registration_gives_kiss_icps_pose():
             np.testing.assert_allclose(got, want, atol=1e-9)
             assert np.linalg.norm(got[:3, 3] - truth[:3, 3]) < 0.05  # and both find the pose
             assert 1 < ours.iterations <= 50
+    # the thread cap holds for the call only
+    import numba
+
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    ours.align_points_to_map(sweep, local_map, np.eye(4), 3.0, 1.0)
+    assert numba.get_num_threads() == numba.config.NUMBA_NUM_THREADS
     # an empty map returns the guess, as kiss-icp does
     empty = VoxelHashMap(voxel_size=1.0, max_distance=30.0, max_points_per_voxel=20)
     g = _pose(0.1, (1.0, 2.0, 0.0))

@@ -375,19 +375,22 @@ class GridRegistration:
         if not grid.built and self.fallback is not None:
             return self.fallback.align_points_to_map(points, voxel_map, guess, max_correspondance_distance, kernel)
         src = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3) @ guess[:3, :3].T + guess[:3, 3])
-        most = numba.config.NUMBA_NUM_THREADS
+        most, before = numba.config.NUMBA_NUM_THREADS, numba.get_num_threads()
         numba.set_num_threads(min(self.threads, most) if self.threads > 0 else most)
-        t_icp, self.iterations = _icp(
-            src,
-            grid.points,
-            grid.starts,
-            grid.lo,
-            grid.dims,
-            grid.voxel,
-            float(max_correspondance_distance),
-            float(kernel),
-            self.max_num_iterations,
-            self.convergence_criterion,
-            _SHIFTS,
-        )
+        try:
+            t_icp, self.iterations = _icp(
+                src,
+                grid.points,
+                grid.starts,
+                grid.lo,
+                grid.dims,
+                grid.voxel,
+                float(max_correspondance_distance),
+                float(kernel),
+                self.max_num_iterations,
+                self.convergence_criterion,
+                _SHIFTS,
+            )
+        finally:
+            numba.set_num_threads(before)  # the process's other parallel code (the simulator) keeps its threads
         return _unit_pose(t_icp @ guess)  # rounding over thousands of sweeps must not un-orthogonalise it
