@@ -72,24 +72,3 @@ def test_refine_keeps_the_verified_pose_when_the_icp_leaves_its_neighbourhood_or
     far = query + [100.0, 0, 0]  # nothing within max_range
     pose, refined = refine_loop(match, far, verified)
     assert not refined and np.array_equal(pose, verified)
-
-
-def test_restricted_polish_drops_the_shift_along_a_weak_direction():
-    from orchnet.slam.refine import restrict_to_constrained
-
-    a = np.deg2rad(30.0)
-    along, across = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
-    h = np.eye(6) * 50.0
-    h[3:5, 3:5] = 1000.0 * np.outer(across, across) + 5.0 * np.outer(along, along)  # a row at 30 degrees
-    step = np.eye(4)
-    c, s = np.cos(0.01), np.sin(0.01)
-    step[:2, :2] = [[c, -s], [s, c]]
-    step[:3, 3] = [*(0.3 * along + 0.04 * across), 0.02]
-    out = restrict_to_constrained(step, h, 0.1)
-    np.testing.assert_allclose(out[:2, 3], 0.04 * across, atol=1e-12)  # the slide along the row is gone
-    np.testing.assert_array_equal(out[:3, :3], step[:3, :3])  # rotation and height as polished
-    assert out[2, 3] == step[2, 3]
-    # both directions pinned (ratio above the share): the step as it was; a share of 0 keeps everything
-    h[3:5, 3:5] = 1000.0 * np.outer(across, across) + 400.0 * np.outer(along, along)
-    np.testing.assert_allclose(restrict_to_constrained(step, h, 0.1), step, atol=1e-12)
-    np.testing.assert_allclose(restrict_to_constrained(step, h, 0.0), step, atol=1e-12)

@@ -89,13 +89,6 @@ class SlamConfig(Section):
         description="loop edges: point-to-plane ICP of the two whole scans at this voxel size, metres (0.2 was "
         "measured), from the verified pose (orchnet.slam.refine); 0 (default): the verified pose as it is",
     )
-    loop_refine_min_info: float = Field(
-        0.0,
-        ge=0,
-        le=1,
-        description="loop edges: the polish's horizontal shift kept only along directions whose ICP information "
-        "is at least this share of the best direction's (orchnet.slam.refine.restrict_to_constrained); 0: all",
-    )
     loop_kernel: Literal["cauchy", "huber"] = Field(
         "cauchy", description="robust kernel on loop edges: cauchy or huber"
     )

@@ -31,14 +31,11 @@ def refine_loop(
     max_correspondence: float = 1.0,
     max_shift_m: float = 0.5,
     max_shift_deg: float = 2.0,
-    min_info: float = 0.0,
 ) -> tuple[np.ndarray, bool]:
     """(pose, refined): the query's pose in the match's frame after point-to-plane ICP from `relative_pose`.
 
     `refined` is False (and `relative_pose` returned) when either scan has fewer than 10 points within
     `max_range`, or the ICP moved the pose farther than `max_shift_m` / `max_shift_deg` from where it started.
-    `min_info` > 0 keeps the polish's horizontal shift only along the directions the ICP pins down
-    (restrict_to_constrained): along a row, where point-to-plane ICP may slide, the verified pose stays.
     """
     from orchnet.utils.optional import require
 
@@ -61,26 +58,4 @@ def refine_loop(
     angle = np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
     if not np.all(np.isfinite(pose)) or np.linalg.norm(step[:3, 3]) > max_shift_m or angle > max_shift_deg:
         return init, False
-    if min_info > 0:
-        pose = init @ restrict_to_constrained(step, np.asarray(res.H, dtype=np.float64), min_info)
     return pose, True
-
-
-def restrict_to_constrained(step: np.ndarray, hessian: np.ndarray, min_info: float) -> np.ndarray:
-    """`step` (4x4, in the frame of the pose it starts from) with its horizontal translation projected onto
-    the well-constrained directions of `hessian` (small_gicp's 6x6 at the solution, rotation first).
-
-    The horizontal (x, y) translation block of the Hessian is the information the two scans carry
-    about a horizontal shift; an eigen-direction whose eigenvalue is below `min_info` times the larger
-    one is weakly constrained (a row's length, where trunks alone pin the shift), and the step's
-    component along it is dropped. Height and rotation stay as the ICP left them (ground and trunks
-    fix them in any scene the verifier accepts).
-    """
-    h = 0.5 * (hessian[3:5, 3:5] + hessian[3:5, 3:5].T)
-    vals, vecs = np.linalg.eigh(h)
-    if not np.all(np.isfinite(vals)) or vals[-1] <= 0:
-        return step
-    keep = vecs[:, vals >= min_info * vals[-1]]
-    out = np.array(step, dtype=np.float64)
-    out[:2, 3] = keep @ (keep.T @ step[:2, 3])
-    return out

@@ -198,11 +198,7 @@ def run_slam(
                     if cfg.loop_refine_voxel_m > 0:
                         r = time.perf_counter()
                         edge.relative_pose, edge.refined = refine_loop(
-                            place.scan(edge.match)[:, :3],
-                            pts,
-                            verified,
-                            voxel=cfg.loop_refine_voxel_m,
-                            min_info=cfg.loop_refine_min_info,
+                            place.scan(edge.match)[:, :3], pts, verified, voxel=cfg.loop_refine_voxel_m
                         )
                         t_refine += time.perf_counter() - r
                     graph.offer_loop(edge)
