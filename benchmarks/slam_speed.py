@@ -34,7 +34,7 @@ import numpy as np
 PREVIOUS_KISS = {"max_range": 30.0, "min_range": 1.0, "voxel_size": 1.0, "max_iterations": 50, "deskew": True}
 
 
-def parse_settings(items: list[str]) -> dict:
+def parse_settings(items: list[str], flag: str = "--set") -> dict:
     """`FIELD=VALUE` strings -> validated SlamConfig fields (ConfigError naming the bad one)."""
     from pydantic import ValidationError
 
@@ -45,22 +45,24 @@ def parse_settings(items: list[str]) -> dict:
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or key not in SlamConfig.model_fields:
-            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE with a field of SlamConfig (e.g. kiss_voxel_size)")
+            raise ConfigError(f"{flag} {item!r}: expected FIELD=VALUE, a field of SlamConfig (e.g. kiss_voxel_size)")
         out[key] = value
     try:
         return SlamConfig(**out).model_dump(include=set(out))
     except ValidationError as err:
         first = err.errors()[0]
         key = str(first["loc"][0])
-        raise ConfigError(f"--set {key}={out.get(key)!r}: {first['msg']}") from None
+        raise ConfigError(f"{flag} {key}={out.get(key)!r}: {first['msg']}") from None
 
 
-def checked_inputs(dataset: Path, items: list[str]) -> dict:
-    """The validated --set settings after checking DATASET is a dataset folder; one error line, exit 2."""
+def checked_inputs(dataset: Path, items: list[str], baseline: list[str] | None = None) -> dict:
+    """The validated --set settings (and --baseline, checked alike) after checking DATASET is a dataset folder;
+    one error line, exit 2."""
     from orchnet.errors import DataError, OrchnetError
 
     try:
         settings = parse_settings(items)
+        parse_settings(baseline or [], "--baseline")
         if not (dataset / "meta.yaml").is_file():
             raise DataError(f"{dataset}: not a dataset folder (expected meta.yaml and scans/)")
     except OrchnetError as exc:
@@ -231,8 +233,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
 
-    settings = checked_inputs(args.dataset, args.set)
-    base_settings = {**settings, **checked_inputs(args.dataset, args.baseline)} if args.baseline else None
+    settings = checked_inputs(args.dataset, args.set, args.baseline)
+    base_settings = {**settings, **parse_settings(args.baseline, "--baseline")} if args.baseline else None
     os.environ.pop("ORCHNET_KISS_CACHE", None)
     frames = place_frames_before(args.dataset, args.sweeps or None)
     rows = []

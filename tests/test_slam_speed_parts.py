@@ -123,15 +123,17 @@ def test_kiss_settings_cover_every_kiss_setting_and_reach_kiss_icp():
         ("slam_speed.py", "kiss_min_motion_m=-1"),
         ("slam_speed.py", "kiss_voxel=1"),
         ("kiss_profile.py", "kiss_convergence=0"),
+        ("slam_speed.py --baseline", "kiss_grid_icp=maybe"),
     ],
 )
 def test_speed_benchmarks_refuse_bad_settings_in_one_line(tmp_path, script, setting):
+    script, _, flag = script.partition(" ")
     proc = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / script), str(tmp_path), "--set", setting],
+        [sys.executable, str(REPO / "benchmarks" / script), str(tmp_path), flag or "--set", setting],
         capture_output=True,
         text=True,
         timeout=120,
     )
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
-    assert setting.split("=")[0] in lines[0]
+    assert setting.split("=")[0] in lines[0] and lines[0].startswith(f"error: {flag or '--set'} ")
