@@ -60,11 +60,12 @@ class _Candidate:
 class _TruthDetector:
     """A loop source that proposes true revisits (relative pose from the truth, optionally perturbed)."""
 
-    def __init__(self, ref: np.ndarray, pairs: dict[int, tuple[int, np.ndarray]]):
-        self.ref, self.pairs, self.n = ref, pairs, 0
+    def __init__(self, ref: np.ndarray, pairs: dict[int, tuple[int, np.ndarray]], late: int = 0):
+        self.ref, self.pairs, self.n, self.late = ref, pairs, 0, late
 
     def add(self, points, pose=None, timestamp=None):
-        k, self.n = self.n, self.n + 1
+        """The loop of query k - late (a late confirmation, as the detector's sequence test gives one)."""
+        k, self.n = self.n - self.late, self.n + 1
         if k not in self.pairs:
             return []
         m, pert = self.pairs[k]
@@ -226,6 +227,26 @@ def test_run_slam_refines_loop_edges_from_the_verified_pose_when_asked(tiny_orch
     for e in res.loops:
         if not e.refined:
             assert np.array_equal(e.relative_pose, e.verified_pose)
+    # loops confirmed two frames after their query are polished with the query's own scan, not the frame's
+    import orchnet.slam.run as slam_run
+
+    seen, polish = [], slam_run.refine_loop
+
+    def spy(match_points, query_points, *a, **k):
+        seen.append(query_points)
+        return polish(match_points, query_points, *a, **k)
+
+    slam_run.refine_loop = spy
+    try:
+        late = run_slam(ds, cfg=cfg, detector=_TruthDetector(ref, pairs, late=2), window=window)
+    finally:
+        slam_run.refine_loop = polish
+    scans = load_sequence(ds)
+    on_time = [e for e in res.loops if e.query < n - 2]  # the last two queries' loops never come
+    assert [e.query for e in late.loops] == [e.query for e in on_time] and len(seen) == len(late.loops) >= 4
+    for e, q in zip(late.loops, seen, strict=True):
+        np.testing.assert_array_equal(q, scans.scan(e.query)[:, :3])
+    assert [e.refined for e in late.loops] == [e.refined for e in on_time]
     # off (the default): the edges are the verified poses
     plain = run_slam(ds, cfg=SlamConfig(odometry="sim"), detector=_TruthDetector(ref, pairs), window=window)
     assert plain.metrics["loops_refined"] == 0

@@ -197,8 +197,10 @@ def run_slam(
                     )
                     if cfg.loop_refine_voxel_m > 0:
                         r = time.perf_counter()
+                        # a loop confirmed late (the sequence test) belongs to a query before frame k
+                        qpts = pts if edge.query == k else place.scan(edge.query)[:, :3]
                         edge.relative_pose, edge.refined = refine_loop(
-                            place.scan(edge.match)[:, :3], pts, verified, voxel=cfg.loop_refine_voxel_m
+                            place.scan(edge.match)[:, :3], qpts, verified, voxel=cfg.loop_refine_voxel_m
                         )
                         t_refine += time.perf_counter() - r
                     graph.offer_loop(edge)
