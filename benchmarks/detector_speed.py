@@ -16,6 +16,9 @@ LoopDetector(verify=True, top_k=5), once per pass, in the same process on the sa
   before+worker    the same with one registration worker process
   current          the current Verifier, one process
   current+worker   the current Verifier with one registration worker process (Verifier(workers=1))
+  current/threads2, current+worker/threads2
+                   the current Verifier with small_gicp on two threads (its OpenMP sums may differ in the
+                   last bits: compare the decisions)
   current+worker/serial-lanes
                    the same, but the lane-shifted alternatives of the aliasing tests registered one by
                    one in this process (how they ran before they went through Verifier.refine_many)
@@ -65,6 +68,8 @@ PASSES = {
     "current": {},
     "current+worker": {"workers": 1},
     "current+worker/serial-lanes": {"workers": 1},
+    "current/threads2": {"num_threads": 2},
+    "current+worker/threads2": {"workers": 1, "num_threads": 2},
     "current/register-all": {},
     "current+worker/register-all": {"workers": 1},
 }
@@ -440,6 +445,20 @@ def main() -> None:
                     f"  {name} / current: every candidate's fitness, pose bits and reason identical on "
                     f"{len(r['wall']) - differ} of {len(r['wall'])} adds"
                 )
+    for name in ("current/threads2", "current+worker/threads2"):
+        if name in res and "current" in res:
+            a, b = res[name]["decisions"], res["current"]["decisions"]
+            same = sum(
+                len(x) == len(y) and all((p[0], p[3]) == (q[0], q[3]) for p, q in zip(x, y, strict=True))
+                for x, y in zip(a, b)
+            )
+            fit = [
+                abs(p[1] - q[1]) for x, y in zip(a, b) for p, q in zip(x, y) if p[1] is not None and q[1] is not None
+            ]
+            print(
+                f"  {name} / current: every candidate's match and decision (reason) the same on {same} of "
+                f"{len(a)} adds; largest fitness difference {max(fit, default=0.0):.2e}"
+            )
     for name in REGISTER_ALL:
         skip = name.replace("/register-all", "")
         if name in res and skip in res:
