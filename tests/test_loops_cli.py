@@ -259,6 +259,28 @@ def test_detect_workers_give_the_same_loops(tmp_path, tiny_checkpoint, tiny_orch
     assert r.returncode == 2 and "--workers" in r.stderr and not (tmp_path / "x.csv").exists()
 
 
+def test_detect_threads_reach_the_registrations_and_keep_the_loops(tmp_path, tiny_checkpoint, tiny_orchard):
+    """--threads 2 runs each registration on two threads: the same loops (matches) as one thread."""
+    import csv
+
+    data = tiny_orchard["autumn"]
+    pairs = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"loops{threads}.csv"
+        args = ["detect", "--checkpoint", tiny_checkpoint, "--dataset", data, "--out", out, "--verify"]
+        args += ["--threshold", "0.5", "--top-k", "2", "--max-frames", "70", "--no-aliasing", "--threads", threads]
+        args += ["--database", tmp_path / f"db{threads}"]
+        r = orchnet(*args)
+        assert r.returncode == 0, r.stderr
+        with out.open() as f:
+            pairs.append([(row["query"], row["match"]) for row in csv.DictReader(f)])
+        saved = json.loads((tmp_path / f"db{threads}" / "detector.json").read_text())
+        assert saved["verifier"]["num_threads"] == int(threads)  # the setting reached the Verifier
+    assert pairs[0] == pairs[1] and len(pairs[0]) > 1
+    r = orchnet("detect", "--dataset", data, "--out", tmp_path / "x.csv", "--verify", "--threads", "0")
+    assert r.returncode == 2 and "--threads" in r.stderr and not (tmp_path / "x.csv").exists()
+
+
 def _dataset_copy(src: Path, dst: Path, skip: tuple[str, ...] = ()) -> Path:
     """A changeable copy of a native dataset: its text files copied (but `skip`), scans/ linked."""
     import shutil

@@ -273,6 +273,13 @@ def register(app: typer.Typer) -> None:
             min=0,
             help="Extra processes that share each scan's registrations (--verify; same results, uses more cores).",
         ),
+        threads: int = typer.Option(
+            1,
+            "--threads",
+            min=1,
+            help="Threads of each registration (--verify, small_gicp): 2 on a two-core robot is as fast as "
+            "--workers 1 or faster, same decisions measured (docs/loops.md); do not combine with --workers there.",
+        ),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file and --database."),
         max_frames: Optional[int] = typer.Option(None, "--max-frames", help="Stream only the first N frames."),
         format: str = typer.Option("auto", "--format", help="Dataset format (auto-detected by default)."),
@@ -360,6 +367,7 @@ def register(app: typer.Typer) -> None:
                 workers,
                 odometry,
                 relative_threshold,
+                threads,
             )
         if as_json:
             typer.echo(json.dumps(summary))
@@ -407,6 +415,7 @@ def _detect(
     workers: int = 0,
     odometry: str = "dataset",
     relative_threshold: Optional[float] = None,
+    threads: int = 1,
 ) -> dict[str, Any]:
     """The work of `orchnet detect`; returns the JSON summary."""
     import numpy as np
@@ -438,7 +447,7 @@ def _detect(
         from orchnet.loops.verify import Verifier
 
         given = {"threshold": threshold, "relative_threshold": relative_threshold}
-        verifier = Verifier(workers=workers, **{k: v for k, v in given.items() if v is not None})
+        verifier = Verifier(workers=workers, num_threads=threads, **{k: v for k, v in given.items() if v is not None})
     n = len(seq) if max_frames is None else min(len(seq), max_frames)
     db_poses = None
     if database is not None and odometry != "dataset":
@@ -469,6 +478,7 @@ def _detect(
             det.verifier.relative_threshold = float(relative_threshold)
         if det.verifier is not None:
             det.verifier.workers = int(workers)  # not saved with a database: a run-time choice
+            det.verifier.num_threads = int(threads)  # a map saved with other threads registers the same
         verify = det.verify
         if not verify and threshold is not None:
             det.max_distance = float(threshold)
