@@ -50,10 +50,11 @@ def _poses_through_scan_fields(seq, n: int, settings: dict) -> np.ndarray:
     return out
 
 
-def _run(seq, deskew: bool) -> np.ndarray:
+def _run(seq, deskew: bool, sweep_start: bool = False) -> np.ndarray:
+    """run_kiss's poses: kiss-icp's own (at each sweep's last point) unless sweep_start."""
     from orchnet.localize.odometry import run_kiss
 
-    return run_kiss(seq, **_settings(deskew), stop=N)
+    return run_kiss(seq, **_settings(deskew), stop=N, sweep_start=sweep_start)
 
 
 @pytest.mark.parametrize("deskew", [True, False])
@@ -113,7 +114,13 @@ def test_run_kiss_equals_the_slam_workers_poses_exactly(tiny_orchard):
     assert pipe.sent[-1][0] == "done", pipe.sent[-1]
     streamed = np.concatenate([m[2] for m in pipe.sent if m[0] == "poses"])
     assert [m[1] for m in pipe.sent if m[0] == "poses"] == list(range(0, N, 16))
-    np.testing.assert_array_equal(_run(load_sequence(ds, frames="all"), SlamConfig().kiss_deskew), streamed)
+    seq = load_sequence(ds, frames="all")
+    np.testing.assert_array_equal(_run(seq, SlamConfig().kiss_deskew, sweep_start=True), streamed)
+    # sweep_start=False: kiss-icp's own poses, as run_kiss gives them
+    pipe = _Pipe()
+    _worker(pipe, str(ds), N, kiss_settings(SlamConfig()), None, 1, False)
+    own = np.concatenate([m[2] for m in pipe.sent if m[0] == "poses"])
+    np.testing.assert_array_equal(_run(seq, SlamConfig().kiss_deskew), own)
 
 
 def test_run_kiss_with_the_wheel_prior_equals_the_slam_workers_kiss_wheel_poses(tiny_orchard):

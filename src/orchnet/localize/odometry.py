@@ -159,8 +159,13 @@ def run_kiss(
     stop: int | None = None,
     progress: bool = False,
     wheel: np.ndarray | None = None,
+    sweep_start: bool = True,
 ) -> np.ndarray:
-    """kiss-icp over frames 0..stop-1 of seq: (N, 4, 4) sensor poses in the first scan's frame.
+    """kiss-icp over frames 0..stop-1 of seq: (N, 4, 4) sensor poses in the frame of the first sweep's end.
+
+    With per-point times (deskew) kiss-icp's pose of a sweep is the one at its last point; `sweep_start`
+    (default) returns the pose at each sweep's first point instead, the instant its timestamp names
+    (orchnet.slam.stream.sweep_start_poses); False: kiss-icp's own poses. Without times nothing moves.
 
     `deskew` uses the points' `time` field (motion compensation within the sweep) when the
     format has one; the sweep period comes from `seq.meta["scan_rate_hz"]` (default 10 Hz).
@@ -194,13 +199,20 @@ def run_kiss(
         settings["wheel"] = hashlib.sha256(np.ascontiguousarray(wheel[:n]).tobytes()).hexdigest()[:20]
     cache = _kiss_cache_path(seq, n, settings)
     if cache is not None and cache.is_file():
-        return np.load(cache)
-    poses = _run_kiss(seq, n, settings, progress, wheel)
-    if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_suffix(f".{os.getpid()}.tmp.npy")
-        np.save(tmp, poses)
-        os.replace(tmp, cache)
+        poses = np.load(cache)  # kiss-icp's own poses
+    else:
+        poses = _run_kiss(seq, n, settings, progress, wheel)
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cache.with_suffix(f".{os.getpid()}.tmp.npy")
+            np.save(tmp, poses)
+            os.replace(tmp, cache)
+    if sweep_start and n > 0:
+        from orchnet.slam.stream import SweepFrames, sweep_start_poses
+
+        frames = SweepFrames(seq, bool(settings["deskew"]))
+        if frames.use_time:
+            poses = sweep_start_poses(poses, np.asarray(seq.timestamps, dtype=np.float64)[:n], frames.period)
     return poses
 
 

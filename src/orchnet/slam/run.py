@@ -330,7 +330,8 @@ def _odometry_source(
         file = Path(wheel) if wheel is not None else Path(full.root) / WHEEL_FILE
         prior = read_wheel_odometry(file, len(full))[:n]
         settings["wheel"] = [str(file.resolve()), file.stat().st_size, file.stat().st_mtime_ns]
-    cache = _kiss_cache_path(full, n, settings)
+    # the stream's poses are at each sweep's first point (slam.stream.sweep_start_poses): cached under their own key
+    cache = _kiss_cache_path(full, n, {**settings, "pose_at": "first point"})
     if cache is not None and cache.is_file():
         return _Known(np.load(cache)[idx], n_sweeps=n)
     stream = OdometryStream(full.root, n, settings, wheel=prior, threads=cfg.kiss_threads)

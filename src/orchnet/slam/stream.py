@@ -4,6 +4,18 @@ kiss-icp's Python binding holds the GIL while it registers a sweep, so a thread 
 wait; a process runs it on the other core while the loop detector and the pose graph work on the
 place frames here. The worker reads and decodes the sweeps itself (the dataset folder, not the
 points, crosses the process boundary) and sends each sweep's pose as soon as it has it.
+
+Time of a pose. kiss-icp (1.x) deskews a sweep to its latest point and reports the sensor pose at
+that instant (its Preprocessing.cpp moves each point by exp((stamp - 1) * motion), stamps normalised
+to the sweep's first and last point). A sweep's timestamp (the datasets' timestamps.txt, the
+simulator's poses, a driver's stamp of the first firing) is its first point, one sweep period
+earlier: at 1 m/s that is 0.1 m along the path, a lead that no rigid alignment of the whole run
+removes, since it points along the direction of travel. With per-point times orchnet therefore
+takes the pose at each sweep's first point (`sweep_start_poses`): for back-to-back sweeps the pose
+kiss-icp reported after the previous sweep (sweep i starts where sweep i-1 ends), across a gap in
+the stamps the constant-velocity motion between the two neighbouring ends, and for sweep 0 its
+successor's motion run back one period. Without per-point times kiss-icp deskews nothing and its
+pose is kept as it is.
 """
 
 from __future__ import annotations
@@ -19,6 +31,57 @@ from typing import Any
 import numpy as np
 
 from orchnet.errors import DataError, OrchnetError
+
+
+def _along(a: np.ndarray, b: np.ndarray, f: float) -> np.ndarray:
+    """Pose a moved the share f of the way to pose b at constant body velocity: a exp(f log(a^-1 b)) (4x4);
+    a itself (the same bits) at f == 0, f < 0 runs the motion backwards."""
+    if f == 0.0:
+        return np.array(a, dtype=np.float64)
+    from scipy.linalg import expm, logm
+
+    rel = np.linalg.inv(a) @ b
+    step = np.real(expm(f * np.real(logm(rel))))
+    step[3] = (0.0, 0.0, 0.0, 1.0)
+    return np.asarray(a, dtype=np.float64) @ step
+
+
+def _start_share(stamps: np.ndarray | None, period: float, i: int) -> float:
+    """Where sweep i's first point lies between the neighbouring sweeps' last points, as a share of the way
+    (see sweep_start_poses): 0 for back-to-back sweeps (i >= 1), -1 for sweep 0 followed back to back."""
+    if stamps is None or len(stamps) < 2:
+        return -1.0 if i == 0 else 0.0
+    if i == 0:
+        gap = float(stamps[1] - stamps[0])
+        return -min(1.0, period / gap) if gap > 0 else -1.0
+    gap = float(stamps[i] - stamps[i - 1])
+    if not gap > 0:
+        return 0.0
+    f = (gap - period) / gap
+    return 0.0 if abs(f) < 1e-6 else float(min(1.0, max(0.0, f)))
+
+
+def sweep_start_pose(end: np.ndarray, stamps: np.ndarray | None, period: float, i: int) -> np.ndarray:
+    """The sensor pose (4x4) at sweep i's first point, from kiss-icp's poses at the sweeps' last points `end`
+    ((>= i + 1, 4, 4); sweep 0 needs sweep 1's as well when there is one); `stamps` (each sweep's first-point
+    time, seconds; None: back to back) and the sweep `period` (seconds). See the module docstring."""
+    if i == 0:
+        if len(end) < 2:
+            return np.array(end[0], dtype=np.float64)
+        return _along(end[0], end[1], _start_share(stamps, period, 0))
+    return _along(end[i - 1], end[i], _start_share(stamps, period, i))
+
+
+def sweep_start_poses(end: np.ndarray, stamps: np.ndarray | None = None, period: float = 0.1) -> np.ndarray:
+    """(N, 4, 4) sensor poses at each sweep's first point from kiss-icp's (N, 4, 4) poses at each sweep's last
+    (deskewed runs; see the module docstring): for back-to-back sweeps end[i - 1], across a gap in `stamps` the
+    constant-velocity pose between end[i - 1] and end[i], for sweep 0 end[0] moved back one period."""
+    end = np.asarray(end, dtype=np.float64)
+    if end.ndim != 3 or end.shape[1:] != (4, 4):
+        raise DataError(f"sweep_start_poses: expected (N, 4, 4) poses, got shape {end.shape}")
+    if stamps is not None and len(stamps) < len(end):
+        raise DataError(f"sweep_start_poses: {len(stamps)} timestamps for {len(end)} poses")
+    return np.stack([sweep_start_pose(end, stamps, period, i) for i in range(len(end))]) if len(end) else end.copy()
 
 
 def prefetch(read: Callable[[int], Any], indices: Any, depth: int = 4) -> Iterator[Any]:
@@ -255,8 +318,20 @@ def make_kiss(settings: dict[str, Any], use_time: bool, threads: int) -> Any:
     return odom
 
 
-def _worker(conn: Any, root: str, n: int, settings: dict[str, Any], wheel: np.ndarray | None, threads: int) -> None:
-    """The process body: kiss-icp over sweeps 0..n-1 of the dataset at root; sends ("poses", start, (B, 4, 4))."""
+def _worker(
+    conn: Any,
+    root: str,
+    n: int,
+    settings: dict[str, Any],
+    wheel: np.ndarray | None,
+    threads: int,
+    sweep_start: bool = True,
+) -> None:
+    """The process body: kiss-icp over sweeps 0..n-1 of the dataset at root; sends ("poses", start, (B, 4, 4)).
+
+    With per-point times and `sweep_start` the poses sent are those at each sweep's first point
+    (sweep_start_poses: sweep i's is known once sweep i is registered, sweep 0's once sweep 1 is);
+    otherwise kiss-icp's own."""
     try:
         from orchnet.data import load_sequence
 
@@ -271,6 +346,9 @@ def _worker(conn: Any, root: str, n: int, settings: dict[str, Any], wheel: np.nd
             t_read[0] += time.thread_time() - t
             return out
 
+        shift = bool(sweep_start) and frames.use_time
+        stamps = np.asarray(full.timestamps, dtype=np.float64)[:n]
+        ends = np.empty((n, 4, 4), dtype=np.float64)
         t_kiss, batch, start = 0.0, [], 0
         for i, (pts, times) in enumerate(prefetch(read, range(n), depth=8)):
             if wheel is not None and i > 0:
@@ -279,8 +357,14 @@ def _worker(conn: Any, root: str, n: int, settings: dict[str, Any], wheel: np.nd
             t = time.perf_counter()
             odom.register_frame(pts, times)
             t_kiss += time.perf_counter() - t
-            batch.append(odom.last_pose.copy())
-            if len(batch) == 16 or i == n - 1:
+            ends[i] = odom.last_pose
+            if not shift:
+                batch.append(ends[i].copy())
+            elif i >= 1 or n == 1:
+                # sweep i's first point lies between the ends of sweeps i-1 and i (sweep 0's: run back from 1)
+                todo = range(start + len(batch), i + 1)
+                batch += [sweep_start_pose(ends[: i + 1], stamps, frames.period, k) for k in todo]
+            if batch and (len(batch) >= 16 or i == n - 1):
                 conn.send(("poses", start, np.stack(batch)))
                 start += len(batch)
                 batch = []
@@ -294,7 +378,9 @@ def _worker(conn: Any, root: str, n: int, settings: dict[str, Any], wheel: np.nd
 
 
 class OdometryStream:
-    """kiss-icp over the first n sweeps of a dataset, in a worker process; pose(i) waits for sweep i."""
+    """kiss-icp over the first n sweeps of a dataset, in a worker process; pose(i) waits for sweep i (sweep 0 for
+    sweep 1 as well). The poses are at each sweep's first point when kiss-icp deskews with per-point times and
+    `sweep_start` (see the module docstring)."""
 
     def __init__(
         self,
@@ -303,6 +389,7 @@ class OdometryStream:
         settings: dict[str, Any],
         wheel: np.ndarray | None = None,
         threads: int = 2,
+        sweep_start: bool = True,
     ) -> None:
         import multiprocessing as mp
 
@@ -315,7 +402,7 @@ class OdometryStream:
         self.wait_s = 0.0
         self._proc = ctx.Process(
             target=_worker,
-            args=(child, str(root), self.n, settings, wheel, int(threads)),
+            args=(child, str(root), self.n, settings, wheel, int(threads), bool(sweep_start)),
             name="orchnet-kiss",
             daemon=True,
         )
@@ -337,7 +424,7 @@ class OdometryStream:
             raise DataError(rest[0])
 
     def pose(self, i: int) -> np.ndarray:
-        """(4, 4) kiss-icp pose of sweep i (in the first sweep's frame), waiting for the worker if needed."""
+        """(4, 4) kiss-icp pose of sweep i (in the frame of sweep 0's end), waiting for the worker if needed."""
         t = time.perf_counter()
         while self.have <= i:
             self._receive()
