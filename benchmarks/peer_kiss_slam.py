@@ -19,6 +19,14 @@ running orchnet here; one dataset per call, so each call fits a queue slot. `--p
 KISS-SLAM row from an earlier `--json` of this script on the same dataset and sweeps (KISS-SLAM's result
 does not depend on orchnet's code: it gets the same decoded sweeps), so a change on orchnet's side is
 compared without running the peer again; the row then names the file it came from.
+
+Both systems are scored at the same instant of each sweep: its first point, the time its timestamp
+and the reference pose name. KISS-SLAM's kiss-icp, fed per-point times, reports each sweep at its
+last point (one period later), as orchnet's kiss-icp does; its poses go through the same
+orchnet.slam.stream.sweep_start_poses that `orchnet slam` uses (a closure's map origins are compared
+with the truth one sweep later, at their last point). `--json FILE` also keeps KISS-SLAM's raw result
+in FILE.kiss_slam.npz, so `--peer-from FILE` re-scores it; a row reused from a file without one keeps
+its old score and says so (`pose_time`).
 """
 
 from __future__ import annotations
@@ -110,17 +118,25 @@ def run_kiss_slam(python: str, dataset: Path, n: int) -> dict:
     return r
 
 
-def score_kiss_slam(r: dict, place_idx: np.ndarray, ref_place: np.ndarray, ref_all: np.ndarray) -> dict:
+def score_kiss_slam(
+    r: dict, place_idx: np.ndarray, ref_place: np.ndarray, ref_all: np.ndarray, stamps: np.ndarray, period: float
+) -> dict:
+    """KISS-SLAM's ATE at the place frames (each sweep at its first point) and its closures' pose errors."""
     from orchnet.slam.metrics import ate_rmse, relative_pose_error
+    from orchnet.slam.stream import sweep_start_poses
 
     poses = r["poses"]
     if len(poses) < int(place_idx[-1]) + 1:
         raise SystemExit(f"error: KISS-SLAM returned {len(poses)} poses for {int(place_idx[-1]) + 1} sweeps")
+    poses = sweep_start_poses(poses, stamps[: len(poses)], period)
     starts = r["starts"]
+    last = len(ref_all) - 1
     wrong, worst = 0, 0.0
     for (a, b), t in zip(r["closures"], r["constraints"]):
-        # t: map a's origin in map b's frame (what KISS-SLAM's optimizer takes for a factor a -> b)
-        dt, dr = relative_pose_error(t, ref_all[starts[b]], ref_all[starts[a]])
+        # t: map a's origin in map b's frame (what KISS-SLAM's optimizer takes for a factor a -> b); an origin is
+        # a kiss-icp pose, at its sweep's last point: the truth there is the next sweep's first point
+        ta, tb = ref_all[min(int(starts[a]) + 1, last)], ref_all[min(int(starts[b]) + 1, last)]
+        dt, dr = relative_pose_error(t, tb, ta)
         worst = max(worst, dt)
         wrong += bool(dt > 1.0 or dr > 5.0)
     return {
@@ -129,11 +145,18 @@ def score_kiss_slam(r: dict, place_idx: np.ndarray, ref_place: np.ndarray, ref_a
         "loops_wrong": wrong,
         "loops_pose_error_max_m": worst if len(r["closures"]) else None,
         "seconds": float(r["wall_s"]),
+        "pose_time": "first point",
     }
 
 
+def raw_file(json_file: Path) -> Path:
+    """Where a --json FILE keeps KISS-SLAM's raw result (poses, closures, starts, seconds)."""
+    return json_file.with_name(json_file.name + ".kiss_slam.npz")
+
+
 def earlier_peer_row(file: Path, dataset: Path, sweeps: int) -> dict:
-    """The KISS-SLAM row of an earlier --json of this script for the same dataset and sweeps (SystemExit if not)."""
+    """The KISS-SLAM row of an earlier --json of this script for the same dataset and sweeps (SystemExit if not);
+    without its raw result (raw_file) the row as it was scored then."""
     try:
         old = json.loads(file.read_text())
         row = next(r for r in old["rows"] if r["system"].startswith("KISS-SLAM"))
@@ -144,7 +167,7 @@ def earlier_peer_row(file: Path, dataset: Path, sweeps: int) -> dict:
         raise SystemExit(
             f"error: {file}: {old['dataset']} ({old['sweeps']} sweeps), this comparison: {dataset} ({sweeps})"
         )
-    return {**row, "reused_from": str(file)}
+    return {"pose_time": "last point (scored before the sweep-time fix)", **row, "reused_from": str(file)}
 
 
 def main() -> None:
@@ -178,11 +201,20 @@ def main() -> None:
     ref_all = read_poses(true_all) if true_all.is_file() else full.poses
     length = path_length(ref)
     rows = []
+    period = 1.0 / float(full.meta.get("scan_rate_hz", 10.0) or 10.0)
+    stamps = np.asarray(full.timestamps, dtype=np.float64)
     if args.peer_from is not None:
-        rows.append(earlier_peer_row(args.peer_from, args.dataset, n))
+        row = earlier_peer_row(args.peer_from, args.dataset, n)
+        raw = raw_file(args.peer_from)
+        if raw.is_file():  # re-scored from KISS-SLAM's own output
+            r = dict(np.load(raw))
+            row = {**row, **score_kiss_slam(r, idx, ref, ref_all, stamps, period), "seconds": float(r["wall_s"])}
+        rows.append(row)
     else:
-        ks = score_kiss_slam(run_kiss_slam(args.kiss_slam_python, args.dataset, n), idx, ref, ref_all)
-        rows.append({"system": "KISS-SLAM (defaults)", **ks})
+        r = run_kiss_slam(args.kiss_slam_python, args.dataset, n)
+        if args.json:
+            np.savez(raw_file(args.json), **r)
+        rows.append({"system": "KISS-SLAM (defaults)", **score_kiss_slam(r, idx, ref, ref_all, stamps, period)})
     if args.orchnet_out is not None:
         m = json.loads((args.orchnet_out / "summary.json").read_text())
         if m["frames"] != frames:

@@ -519,7 +519,7 @@ def peer_block(files: list[Path]) -> str:
         "| dataset | system | ATE RMSE | share of path | loops accepted | wrong loops | seconds |",
         "|---|---|---:|---:|---:|---:|---:|",
     ]
-    reused = False
+    reused = late = False
     for f in files:
         try:
             d = json.loads(f.read_text())
@@ -530,7 +530,9 @@ def peer_block(files: list[Path]) -> str:
             raise SystemExit(f"{f}: not a `peer_kiss_slam.py --json` output ({exc})") from None
         for r in rows:
             reused = reused or bool(r.get("reused_from"))
-            system = r["system"] + (" \\*" if r.get("reused_from") else "")
+            old_time = str(r.get("pose_time", "first point")).startswith("last point")
+            late = late or old_time
+            system = r["system"] + (" \\*" if r.get("reused_from") else "") + (" †" if old_time else "")
             lines.append(
                 f"| {name} ({n:,} sweeps, {length:.0f} m) | {system} | {r['ate_m']:.3f} m | "
                 f"{100 * r['ate_m'] / max(length, 1e-9):.2f} % | {r['loops_accepted']} | {r['loops_wrong']} | "
@@ -543,6 +545,12 @@ def peer_block(files: list[Path]) -> str:
             "\n\\* the row of an earlier run of the same command on the same dataset (`--peer-from`): the peer's "
             "result does not depend on orchnet's code.\n"
             if reused
+            else ""
+        )
+        + (
+            "\n† scored with each sweep at its last point (kiss-icp's own pose time), one sweep period after the "
+            "reference: the score before the sweep-time fix; the other rows take each sweep at its first point.\n"
+            if late
             else ""
         )
     )

@@ -6,6 +6,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -256,6 +257,11 @@ def test_peer_block_has_a_row_per_system_of_each_json(docs_tables, tmp_path):
         docs_tables.peer_block([tmp_path / "old.json"])
 
 
+def _write(path, data):
+    path.write_text(json.dumps(data))
+    return path
+
+
 def test_peer_rows_reused_from_an_earlier_run_are_marked(docs_tables, tmp_path):
     spec = importlib.util.spec_from_file_location("peer", REPO / "benchmarks" / "peer_kiss_slam.py")
     peer = importlib.util.module_from_spec(spec)
@@ -266,7 +272,17 @@ def test_peer_rows_reused_from_an_earlier_run_are_marked(docs_tables, tmp_path):
     old = tmp_path / "peer-old.json"
     old.write_text(json.dumps({"dataset": str(ds), "sweeps": 5833, "path_length_m": 560.3, "rows": rows}))
     row = peer.earlier_peer_row(old, ds, 5833)
-    assert row == {**rows[0], "reused_from": str(old)}
+    # a row of a file from before the sweep-time fix says how it was scored, and the table marks it
+    assert row == {**rows[0], "reused_from": str(old), "pose_time": "last point (scored before the sweep-time fix)"}
+    assert "† scored with each sweep at its last point" in docs_tables.peer_block(
+        [_write(tmp_path / "late.json", {"dataset": str(ds), "sweeps": 5833, "path_length_m": 560.3, "rows": [row]})]
+    )
+    fresh = {**rows[0], "pose_time": "first point"}
+    (tmp_path / "fresh.json").write_text(
+        json.dumps({"dataset": str(ds), "sweeps": 5833, "path_length_m": 560.3, "rows": [fresh]})
+    )
+    assert peer.earlier_peer_row(tmp_path / "fresh.json", ds, 5833)["pose_time"] == "first point"
+    assert peer.raw_file(tmp_path / "fresh.json").name == "fresh.json.kiss_slam.npz"
     with pytest.raises(SystemExit, match=r"peer-old.json: .*autumn \(5833 sweeps\), this comparison: .* \(100\)"):
         peer.earlier_peer_row(old, ds, 100)
     (tmp_path / "bad.json").write_text("{}")
@@ -275,9 +291,40 @@ def test_peer_rows_reused_from_an_earlier_run_are_marked(docs_tables, tmp_path):
     new = tmp_path / "peer-new.json"
     new.write_text(json.dumps({"dataset": str(ds), "sweeps": 5833, "path_length_m": 560.3, "rows": [row]}))
     body = docs_tables.peer_block([new])
-    assert "| KISS-SLAM (defaults) \\* | 0.147 m |" in body and "earlier run of the same command" in body
-    assert "earlier run" not in docs_tables.peer_block([old])
+    assert "| KISS-SLAM (defaults) \\* † | 0.147 m |" in body and "earlier run of the same command" in body
+    assert "earlier run" not in docs_tables.peer_block([old]) and "†" not in docs_tables.peer_block([old])
     # a simulated run's seed names the run
     new.write_text(json.dumps({"dataset": str(ds), "seed": 1000, "sweeps": 5833, "path_length_m": 560.3, "rows": rows}))
     body = docs_tables.peer_block([new])
     assert "| autumn, seed 1000 (5,833 sweeps, 560 m) | KISS-SLAM (defaults) | 0.147 m |" in body
+
+
+def test_peer_scores_kiss_slam_at_each_sweeps_first_point():
+    """KISS-SLAM's poses (kiss-icp's, at each sweep's last point) are scored at the sweep's first point: a peer whose
+    poses are exactly the truth one sweep later scores 0, and its closure between two map origins is exact."""
+    spec = importlib.util.spec_from_file_location("peer", REPO / "benchmarks" / "peer_kiss_slam.py")
+    peer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(peer)
+    n = 30
+    stamps = np.arange(n) * 0.1
+    truth = np.tile(np.eye(4), (n, 1, 1))
+    yaw = 0.05 * np.arange(n)
+    truth[:, 0, 0], truth[:, 0, 1], truth[:, 1, 0], truth[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    truth[:, 0, 3], truth[:, 1, 3] = 0.12 * np.arange(n), 0.01 * np.arange(n) ** 2
+    late = np.concatenate([truth[1:], truth[-1:] @ np.linalg.inv(truth[-2]) @ truth[-1:]])  # each at its last point
+    a, b = 3, 20
+    constraint = np.linalg.inv(late[b]) @ late[a]
+    r = {
+        "poses": late,
+        "starts": np.array([0, 3, 20]),
+        "closures": np.array([[1, 2]]),
+        "constraints": constraint[None],
+        "wall_s": 1.0,
+    }
+    idx = np.arange(3, n, 3)  # sweep 0 is run back at constant velocity: not this truth
+    got = peer.score_kiss_slam(r, idx, truth[idx], truth, stamps, 0.1)
+    assert got["ate_m"] < 1e-6 and got["pose_time"] == "first point"
+    assert got["loops_accepted"] == 1 and got["loops_wrong"] == 0 and got["loops_pose_error_max_m"] < 1e-9
+    from orchnet.slam.metrics import ate_rmse
+
+    assert ate_rmse(late[idx], truth[idx]) > 0.05  # what scoring kiss-icp's own pose time gave
