@@ -224,10 +224,11 @@ def main() -> None:
         from orchnet.slam.run import run_slam
 
         m = run_slam(args.dataset, cfg=SlamConfig(odometry=args.odometry), max_frames=frames, wheel=args.wheel).metrics
+    unpolished = ", loops unpolished" if m["loops_accepted"] and not m.get("loops_refined") else ""
     rows.append(
         {
-            # a run with polished loop edges (orchnet slam --loop-refine) says so
-            "system": f"orchnet slam ({m['odometry']}{', --loop-refine' if m.get('loops_refined') else ''})",
+            # loop edges are polished by default (orchnet slam --loop-refine 0.2); a run whose were not says so
+            "system": f"orchnet slam ({m['odometry']}{unpolished})",
             "ate_m": m["ate_slam_m"],
             "loops_accepted": m["loops_accepted"],
             "loops_wrong": m["loops_wrong"],

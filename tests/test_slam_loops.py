@@ -247,7 +247,9 @@ def test_run_slam_refines_loop_edges_from_the_verified_pose_when_asked(tiny_orch
     for e, q in zip(late.loops, seen, strict=True):
         np.testing.assert_array_equal(q, scans.scan(e.query)[:, :3])
     assert [e.refined for e in late.loops] == [e.refined for e in on_time]
-    # off (the default): the edges are the verified poses
-    plain = run_slam(ds, cfg=SlamConfig(odometry="sim"), detector=_TruthDetector(ref, pairs), window=window)
+    # on by default; off (0): the edges are the verified poses
+    assert SlamConfig().loop_refine_voxel_m == 0.2
+    off = SlamConfig(odometry="sim", loop_refine_voxel_m=0.0)
+    plain = run_slam(ds, cfg=off, detector=_TruthDetector(ref, pairs), window=window)
     assert plain.metrics["loops_refined"] == 0
     assert all(np.array_equal(e.relative_pose, e.verified_pose) for e in plain.loops)

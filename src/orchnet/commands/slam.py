@@ -41,7 +41,7 @@ def register(app: typer.Typer) -> None:
             None,
             "--loop-refine",
             help="Polish each loop's pose by point-to-plane ICP of the two whole scans at this voxel size, "
-            "metres (e.g. 0.2; default slam.loop_refine_voxel_m, 0: off; docs/localize.md#slam).",
+            "metres (default slam.loop_refine_voxel_m, 0.2; 0: off, the verified pose; docs/localize.md#slam).",
         ),
         r_th: Optional[float] = r_th_option(),
         window: Optional[int] = window_option("Frames excluded before each loop query"),

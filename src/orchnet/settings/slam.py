@@ -84,10 +84,11 @@ class SlamConfig(Section):
     loop_sigma_z_m: float = Field(0.1, gt=0, description="loop edges: std of the vertical translation, metres")
     loop_sigma_rot_rad: float = Field(0.02, gt=0, description="loop edges: std of each rotation axis, radians")
     loop_refine_voxel_m: float = Field(
-        0.0,
+        0.2,
         ge=0,
-        description="loop edges: point-to-plane ICP of the two whole scans at this voxel size, metres (0.2 was "
-        "measured), from the verified pose (orchnet.slam.refine); 0 (default): the verified pose as it is",
+        description="loop edges: point-to-plane ICP of the two whole scans at this voxel size, metres, from the "
+        "verified pose (orchnet.slam.refine; default 0.2, measured in docs/localize.md#slam); 0: the verified pose "
+        "as it is",
     )
     loop_kernel: Literal["cauchy", "huber"] = Field(
         "cauchy", description="robust kernel on loop edges: cauchy or huber"
