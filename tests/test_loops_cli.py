@@ -243,15 +243,19 @@ def test_detect_map_queries_last_seasons_database(tmp_path, tiny_checkpoint, tin
     assert r.returncode == 2 and "--margin" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
+def _tiny_detect(checkpoint, data, out, *extra):
+    """`orchnet detect` arguments of the tiny orchard's verified run without aliasing tests, plus `extra`."""
+    args = ["detect", "--checkpoint", checkpoint, "--dataset", data, "--out", out, "--verify"]
+    return [*args, "--threshold", "0.5", "--top-k", "2", "--max-frames", "70", "--no-aliasing", *extra]
+
+
 def test_detect_workers_give_the_same_loops(tmp_path, tiny_checkpoint, tiny_orchard):
     """--workers 1 shares the registrations with a worker process: the same loops, byte for byte."""
     data = tiny_orchard["autumn"]
     outs = []
     for workers in ("0", "1"):
         out = tmp_path / f"loops{workers}.csv"
-        args = ["detect", "--checkpoint", tiny_checkpoint, "--dataset", data, "--out", out, "--verify"]
-        args += ["--threshold", "0.5", "--top-k", "2", "--max-frames", "70", "--no-aliasing", "--workers", workers]
-        r = orchnet(*args)
+        r = orchnet(*_tiny_detect(tiny_checkpoint, data, out, "--workers", workers))
         assert r.returncode == 0, r.stderr
         outs.append(out.read_text())
     assert outs[0] == outs[1] and len(outs[0].splitlines()) > 1
@@ -267,10 +271,8 @@ def test_detect_threads_reach_the_registrations_and_keep_the_loops(tmp_path, tin
     pairs = []
     for threads in ("1", "2"):
         out = tmp_path / f"loops{threads}.csv"
-        args = ["detect", "--checkpoint", tiny_checkpoint, "--dataset", data, "--out", out, "--verify"]
-        args += ["--threshold", "0.5", "--top-k", "2", "--max-frames", "70", "--no-aliasing", "--threads", threads]
-        args += ["--database", tmp_path / f"db{threads}"]
-        r = orchnet(*args)
+        db = tmp_path / f"db{threads}"
+        r = orchnet(*_tiny_detect(tiny_checkpoint, data, out, "--threads", threads, "--database", db))
         assert r.returncode == 0, r.stderr
         with out.open() as f:
             pairs.append([(row["query"], row["match"]) for row in csv.DictReader(f)])
