@@ -19,6 +19,10 @@ LoopDetector(verify=True, top_k=5), once per pass, in the same process on the sa
   current/threads2, current+worker/threads2
                    the current Verifier with small_gicp on two threads (its OpenMP sums may differ in the
                    last bits: compare the decisions)
+  current/fine-all, current/threads2/fine-all
+                   the same as current (current/threads2) but the fine GICP stage run on every candidate, also
+                   those whose coarse stage ends off the stream's own pose (LoopDetector.off_pose_margin_m =
+                   None, how it ran before; with --poses): same decisions expected, see docs/loops.md
   current+worker/serial-lanes
                    the same, but the lane-shifted alternatives of the aliasing tests registered one by
                    one in this process (how they ran before they went through Verifier.refine_many)
@@ -72,6 +76,8 @@ PASSES = {
     "current+worker/threads2": {"workers": 1, "num_threads": 2},
     "current/register-all": {},
     "current+worker/register-all": {"workers": 1},
+    "current/fine-all": {},
+    "current/threads2/fine-all": {"num_threads": 2},
 }
 #: passes whose lane-shifted alternatives run one by one in this process (lanes_one_by_one)
 SERIAL_LANES = {"current+worker/serial-lanes"}
@@ -79,6 +85,9 @@ SERIAL_LANES = {"current+worker/serial-lanes"}
 BEFORE = {"previous", "previous2", "before", "before+worker"}
 #: passes that register every candidate, also those the own-pose test rules out unregistered (with --poses)
 REGISTER_ALL = {"current/register-all", "current+worker/register-all"}
+#: passes that run the fine stage on every candidate, also those whose coarse stage ends off the stream's own pose
+#: (LoopDetector.off_pose_margin_m = None; with --poses)
+FINE_ALL = {"current/fine-all", "current/threads2/fine-all"}
 
 
 def lanes_one_by_one(verifier, query, match, t_match_query, settings):
@@ -141,6 +150,8 @@ class Pass:
             args.checkpoint, verify=True, top_k=args.top_k, window=args.window, verifier=self.ver
         )
         self.det.skip_out_of_reach = name not in REGISTER_ALL
+        if name in FINE_ALL:
+            self.det.off_pose_margin_m = None
         self.spent = {"describe": 0.0, "prepare": 0.0, "register": 0.0, "lanes": 0.0}
         self.counting = False
         self.wall: list[float] = []
@@ -476,6 +487,25 @@ def main() -> None:
                 f"{n / r['wall'].sum():.1f} scans/s), {a['regs']} -> {r['regs']} candidates registered; same accepted "
                 f"loops on {agree} of the {with_loops} frames with loops; every registered candidate identical on "
                 f"{n - differ} of {n} adds"
+            )
+    for name in FINE_ALL:
+        skip = name.replace("/fine-all", "")
+        if name in res and skip in res:
+            r, a = res[skip], res[name]
+            n = len(r["wall"])
+            agree, with_loops, worst = compare_loops(r["loops"], a["loops"])
+            # a decision: the candidate's match and the kind of its reason (the text before ':'; the figures in it
+            # are the coarse stage's where the fine one was skipped)
+            kind = lambda c: (c[0], None if c[3] is None else c[3].split(":")[0])  # noqa: E731
+            same = sum([kind(c) for c in x] == [kind(c) for c in y] for x, y in zip(r["decisions"], a["decisions"]))
+            moved = sum(c != d for x, y in zip(r["decisions"], a["decisions"]) for c, d in zip(x, y))
+            print(
+                f"  {skip} / {name} (off-pose candidates without their fine stage / every fine stage run): wall "
+                f"{1e3 * a['wall'].mean():.1f} -> {1e3 * r['wall'].mean():.1f} ms/add = "
+                f"{a['wall'].sum() / r['wall'].sum():.2f}x faster ({n / a['wall'].sum():.1f} -> "
+                f"{n / r['wall'].sum():.1f} scans/s); same accepted loops on {agree} of the {with_loops} frames with "
+                f"loops; every candidate's match and decision the same on {same} of {n} adds ({moved} candidates "
+                f"with another fitness or pose)"
             )
     load = os.getloadavg()
     print(f"load average now {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")

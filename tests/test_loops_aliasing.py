@@ -891,6 +891,40 @@ def test_out_of_reach_candidates_are_refused_unregistered_with_the_same_decision
     )
 
 
+def test_off_pose_candidates_skip_the_fine_stage_with_the_same_decisions(tiny_model, tiny_orchard):
+    """Streaming the tiny run with its poses: a candidate whose coarse registration ends farther than the own-pose
+    tolerance + off_pose_margin_m from where the stream's own poses put the query keeps its coarse result, and
+    every accepted loop and every candidate's decision is the one of a detector that runs every fine stage."""
+    from orchnet.data import load_sequence
+    from orchnet.loops import LoopDetector
+    from orchnet.loops.detector import OFF_POSE_MARGIN_M
+
+    seq = load_sequence(tiny_orchard["autumn"])
+    n = min(len(seq), 90)
+    dets = []
+    for margin in (OFF_POSE_MARGIN_M, None):
+        det = LoopDetector.from_checkpoint(tiny_model, window=10, verify=True, top_k=5)
+        assert det.off_pose_margin_m == OFF_POSE_MARGIN_M
+        det.off_pose_margin_m = margin
+        det.verifier.threshold = 0.6  # the tiny preset's sparse scans: loops to accept
+        dets.append(det)
+    loops, decisions = ([], []), ([], [])
+    for k in range(n):
+        pts, pose = seq.scan(k), seq.poses[k]
+        for i, det in enumerate(dets):
+            out = det.add(pts, pose=pose)
+            loops[i].append([c.match for c in out])
+            decisions[i].append(
+                [(c.match, c.accepted, c.fitness, (c.reason or "").split(":")[0]) for c in det.last_candidates]
+            )
+    assert loops[0] == loops[1] and any(loops[0])
+    changed = 0
+    for a, b in zip(*decisions):
+        assert [(m, ok, why) for m, ok, _, why in a] == [(m, ok, why) for m, ok, _, why in b]
+        changed += sum(x[2] != y[2] for x, y in zip(a, b))
+    assert changed > 0  # some candidates did skip their fine stage
+
+
 # ---- the map's own frames of the other lanes ---------------------------------------------------
 def _lane_positions(lanes=5, per_lane=20):
     """Map frames along `lanes` lanes (centres y = k x SPACING), 1 m apart in x; frame = lane * per_lane + i."""

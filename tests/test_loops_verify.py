@@ -56,6 +56,42 @@ def test_early_rejection_keeps_the_accepted_set_and_fitness(scans):
     assert skipped >= 1  # the far frames end after the coarse stage
 
 
+def test_an_expected_place_skips_the_fine_stage_only_off_it(scans):
+    """register(..., expect=(xyz, radius)): a coarse stage that ends farther than radius from xyz gives the coarse
+    result (what a verifier without a fine stage returns), one that ends within it the full registration, bit for
+    bit; register_many passes each candidate its own expect, also through a worker process."""
+    from orchnet.loops.verify import Verifier
+
+    v, coarse_only = Verifier(threshold=0.6), Verifier(threshold=0.6, fine_iterations=0)
+    p = scans.positions
+    q = 40
+    order = np.argsort(np.linalg.norm(p - p[q], axis=1))
+    picks = [int(j) for j in order[1:5]]
+    prep = {j: v.prepare(scans.scan(j)) for j in [q, *picks]}
+    full = [v.register(prep[q], prep[j]) for j in picks]
+    coarse = [coarse_only.register(prep[q], prep[j]) for j in picks]
+    # the fine stage moves every one of these registrations (else the test could not tell the paths apart)
+    assert all(not np.array_equal(a.relative_pose, b.relative_pose) for a, b in zip(full, coarse))
+    far = (np.array([100.0, 0.0, 0.0]), 1.0)  # 100 m away: every coarse stage ends off it
+    for j, f, c in zip(picks, full, coarse):
+        skipped = v.register(prep[q], prep[j], expect=far)
+        assert skipped.fitness == c.fitness and skipped.accepted == c.accepted
+        np.testing.assert_array_equal(skipped.relative_pose, c.relative_pose)
+        kept = v.register(prep[q], prep[j], expect=(f.relative_pose[:3, 3], 0.5))  # the fine result's place
+        assert kept.fitness == f.fitness
+        np.testing.assert_array_equal(kept.relative_pose, f.relative_pose)
+    expects = [far, None, far, (full[3].relative_pose[:3, 3], 0.5)]
+    want = [coarse[0], full[1], coarse[2], full[3]]
+    with Verifier(threshold=0.6, workers=1) as pooled:
+        for verifier in (v, pooled):
+            got = verifier.register_many(prep[q], [prep[j] for j in picks], expects)
+            assert [g.fitness for g in got] == [w.fitness for w in want]
+            for g, w in zip(got, want):
+                np.testing.assert_array_equal(g.relative_pose, w.relative_pose)
+    with pytest.raises(ValueError, match="2 expects for 4 matches"):
+        v.register_many(prep[q], [prep[j] for j in picks], expects[:2])
+
+
 def test_reject_below_is_checked():
     from orchnet.errors import ConfigError
     from orchnet.loops.verify import Verifier

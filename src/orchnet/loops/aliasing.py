@@ -863,6 +863,30 @@ class AliasingFilter:
             return None
         return f"odometry: frame {match} lies {gap:.1f} m from the query by its own poses (> {reach + tol:.2f} m)"
 
+    def expected_place(
+        self,
+        query_pose: np.ndarray | None,
+        match: int,
+        match_pose: Callable[[int], np.ndarray | None],
+        margin: float,
+    ) -> tuple[np.ndarray, float] | None:
+        """(the query's position in stored frame `match`'s frame by the stream's own poses, the own-pose tolerance
+        + `margin` metres), or None when the own-pose test does not apply; no state changes.
+
+        A registration that puts the query farther than the tolerance from that position is refused by the
+        own-pose test, so one whose coarse stage ends more than tolerance + margin away, farther than the fine
+        stage moves a registration (docs/loops.md, "Off-pose candidates"), can skip the fine stage
+        (Verifier.register's `expect`).
+        """
+        if not _finite_pose(query_pose):
+            return None
+        p_m = match_pose(match)
+        tol = self._own_pose_tolerance(query_pose, self._path_after(query_pose), match, p_m)
+        if tol is None or p_m is None:
+            return None
+        here = np.linalg.solve(np.asarray(p_m, dtype=np.float64), np.asarray(query_pose, dtype=np.float64))
+        return here[:3, 3].copy(), float(tol + margin)
+
     def _confirm_late(self, query: int, match: int) -> list[LoopCandidate]:
         """The pending loops of the earlier queries of the sequence `query` confirmed, now accepted (oldest first)."""
         out = []

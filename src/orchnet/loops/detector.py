@@ -47,6 +47,9 @@ DATABASE_VERSION = 1
 #: How a database refers to the checkpoint shipped inside the package (its path differs per install).
 SHIPPED = "orchnet:shipped"
 SHIPPED_NAME = "orchnet-quick.pt"
+#: LoopDetector.off_pose_margin_m: 1.5 x the farthest a fine GICP stage moved a registration on the recorded
+#: candidates of the v3 quick orchard, seed 0 (docs/loops.md, "Off-pose candidates")
+OFF_POSE_MARGIN_M = 4.0
 
 
 def shipped_checkpoint() -> Path:
@@ -306,6 +309,10 @@ class LoopDetector:
         #: refuse unregistered the candidates the own-pose test rules out whatever their registration
         #: (AliasingFilter.out_of_reach); False registers them too (the same decisions; benchmarks/detector_speed.py)
         self.skip_out_of_reach = True
+        #: metres beyond the own-pose tolerance past which a candidate's coarse registration skips the fine
+        #: stage (AliasingFilter.expected_place; the own-pose test refuses it wherever the fine stage would end,
+        #: docs/loops.md "Off-pose candidates"); None registers every candidate to the end
+        self.off_pose_margin_m: float | None = OFF_POSE_MARGIN_M
         self._index = make_index(index, self.dim, **self.index_params)
         self._desc = np.empty((1024, self.dim), dtype=np.float32)
         self._poses: list[np.ndarray] = []
@@ -633,15 +640,20 @@ class LoopDetector:
                 else:
                     c.accepted, c.reason = False, why
         scans = [self._scans[c.match] for c in todo]
+        expects = None
+        if self.aliasing.enabled and pose is not None and self.off_pose_margin_m is not None:
+            expects = [filt.expected_place(pose, c.match, self._pose_of, self.off_pose_margin_m) for c in todo]
         early: dict[tuple[int, bytes], tuple[float, np.ndarray]] = {}
         planned = expected_proposals() if self.aliasing.enabled and v._fast and v.pool is not None else []
         if planned:
-            regs, extra = v.register_many_with(query, scans, [(self._scans[m], t, True) for m, t in planned])
+            regs, extra = v.register_many_with(
+                query, scans, [(self._scans[m], t, True) for m, t in planned], expects=expects
+            )
             for (m, t), r in zip(planned, extra):
                 self._touch(m)
                 early[(m, np.asarray(t, dtype=np.float64).tobytes())] = r
         else:
-            regs = v.register_many(query, scans) if todo else []
+            regs = v.register_many(query, scans, expects) if todo else []
         for c, reg in zip(todo, regs):
             self._touch(c.match)
             c.fitness, c.relative_pose = reg.fitness, reg.relative_pose

@@ -22,6 +22,16 @@ skip it, but a summer pair ended at 0.765, inside that margin. The fine stage ca
 lot (by 0.43 in the sample), so this is a measured rule, not a bound: `reject_below=0` turns it off
 (re-ranking studies that rank the rejected candidates too).
 
+Off-pose candidates (`register(..., expect=(xyz, radius))`): a caller that will refuse a registration putting
+the query farther than some tolerance from a known place (the loop detector's own-pose test within a run: the
+place where the stream's own poses put the query, in the match's frame) passes that place and tolerance plus a
+margin; a seed whose coarse stage ends farther than that from it skips the fine stage, and its result is the
+coarse one (fitness and pose), which the caller refuses as it would the fine one. The margin is a measured
+bound on how far the fine stage moves a registration: over every registration of the v3 quick orchard's seed-0
+runs that ran a fine stage (autumn 3,961, summer 2,643) it moved the pose by 2.69 m at most (99th percentile
+1.36 / 1.52 m); the detector uses 1.5 x that, 4 m (LoopDetector.off_pose_margin_m; docs/loops.md). Every other
+registration, and every seed within reach, runs exactly as without `expect`.
+
 Convergence (`convergence_deg`, `convergence_m`): a GICP stage stops once an update turns by less than
 0.5 degrees and moves by less than 1 cm (small_gicp's defaults, 0.1 degrees and 1 mm, are the previous
 path). Along an orchard row the alignment is nearly degenerate, so with the tighter steps half of the
@@ -114,6 +124,25 @@ def remove_ground(points: np.ndarray, cell: float = 2.0, height: float = 0.3) ->
     alignment; trunks, canopies and structures are what tell two places apart.
     """
     return points[points[:, 2] > cell_floor(points, points, cell) + height]
+
+
+#: (xyz (3,) float64, radius metres): where a caller requires a registered query to lie, in the match's frame
+Expect = tuple[np.ndarray, float]
+
+
+def _off(t: np.ndarray, expect: Expect) -> bool:
+    """Whether T_match_query `t` puts the query farther than expect's radius from expect's position."""
+    xyz, radius = expect
+    return float(np.linalg.norm(t[:3, 3] - np.asarray(xyz, dtype=np.float64))) > float(radius)
+
+
+def _expects(expects: Sequence[Expect | None] | None, n: int) -> list[Expect | None]:
+    if expects is None:
+        return [None] * n
+    out = list(expects)
+    if len(out) != n:
+        raise ValueError(f"register_many: {len(out)} expects for {n} matches")
+    return out
 
 
 def yaw_matrix(yaw: float) -> np.ndarray:
@@ -427,20 +456,28 @@ class Verifier:
             .T_target_source
         )
 
-    def register(self, query: PreparedScan, match: PreparedScan) -> Verification:
-        """Best registration over the yaw seeds: fitness, T_match_query and the acceptance decision."""
+    def register(self, query: PreparedScan, match: PreparedScan, expect: Expect | None = None) -> Verification:
+        """Best registration over the yaw seeds: fitness, T_match_query and the acceptance decision.
+
+        `expect` (xyz, radius): where the caller will require the registered query to lie, in the match's
+        frame; a seed whose coarse stage ends farther than `radius` metres from `xyz` skips the fine stage
+        (its result is the coarse one; see the module docstring, "Off-pose candidates")."""
         best: Verification | None = None
         for yaw in self.seeds(query, match):
             t = yaw_matrix(yaw)
             fit = None
             for stage in ("coarse", "fine"):
                 t = self.align(query, match, t, stage)
-                if stage == "coarse" and self.reject_below > 0 and self.fine_iterations > 0:
+                if stage == "coarse" and self.fine_iterations > 0 and (self.reject_below > 0 or expect is not None):
                     t = np.array(t, dtype=np.float64)
-                    coarse_fit = self.fitness(query, match, t)
-                    if coarse_fit < self.reject_below:
-                        fit = coarse_fit  # hopeless after the coarse stage: the fine stage is skipped
+                    if expect is not None and _off(t, expect):
+                        fit = self.fitness(query, match, t)  # the caller refuses it wherever the fine stage ends
                         break
+                    if self.reject_below > 0:
+                        coarse_fit = self.fitness(query, match, t)
+                        if coarse_fit < self.reject_below:
+                            fit = coarse_fit  # hopeless after the coarse stage: the fine stage is skipped
+                            break
             t = np.array(t, dtype=np.float64)
             if fit is None:
                 fit = self.fitness(query, match, t)
@@ -461,27 +498,36 @@ class Verifier:
         t = np.array(t, dtype=np.float64)
         return self.fitness(query, match, t), t
 
-    def register_many(self, query: PreparedScan, matches: Sequence[PreparedScan]) -> list[Verification]:
-        """register(query, m) for every m, in order (one call per query scan, for callers with a top-k list);
-        shared with the worker processes when `workers` > 0, with the same results."""
+    def register_many(
+        self,
+        query: PreparedScan,
+        matches: Sequence[PreparedScan],
+        expects: Sequence[Expect | None] | None = None,
+    ) -> list[Verification]:
+        """register(query, m, e) for every m (and its `expects` entry, None by default), in order (one call per
+        query scan, for callers with a top-k list); shared with the worker processes when `workers` > 0, with
+        the same results."""
+        ex = _expects(expects, len(matches))
         pool = self.pool
         if pool is None:
-            return [self.register(query, m) for m in matches]
-        return pool.run(self, query, [("register", m) for m in matches])
+            return [self.register(query, m, e) for m, e in zip(matches, ex)]
+        return pool.run(self, query, [("register", m, e) for m, e in zip(matches, ex)])
 
     def register_many_with(
         self,
         query: PreparedScan,
         matches: Sequence[PreparedScan],
         refines: Sequence[tuple[PreparedScan, np.ndarray, bool]] = (),
+        expects: Sequence[Expect | None] | None = None,
     ) -> tuple[list[Verification], list[tuple[float, np.ndarray]]]:
-        """(register_many(query, matches), [refine(query, match, init, coarse) for each of `refines`]), the two
-        lists run as one batch shared with the workers (see the module docstring); the same results."""
+        """(register_many(query, matches, expects), [refine(query, match, init, coarse) for each of `refines`]),
+        the two lists run as one batch shared with the workers (see the module docstring); the same results."""
+        ex = _expects(expects, len(matches))
         pool = self.pool
         if pool is None or not self._fast or not refines:
-            regs = self.register_many(query, matches) if matches else []
+            regs = self.register_many(query, matches, ex) if matches else []
             return regs, [self.refine(query, m, t, coarse) for m, t, coarse in refines]
-        tasks = [("register", m) for m in matches]
+        tasks = [("register", m, e) for m, e in zip(matches, ex)]
         tasks += [("refine", m, np.asarray(t, dtype=np.float64), bool(coarse)) for m, t, coarse in refines]
         out = pool.run(self, query, tasks)
         return out[: len(matches)], out[len(matches) :]

@@ -46,7 +46,7 @@ from orchnet.errors import ConfigError, DataError
 if TYPE_CHECKING:
     from orchnet.loops.verify import PreparedScan, Verification, Verifier
 
-#: ("register", match) or ("refine", match, init 4x4, coarse): see Verifier.register and Verifier.refine
+#: ("register", match[, expect]) or ("refine", match, init 4x4, coarse): see Verifier.register and Verifier.refine
 Task = tuple[Any, ...]
 
 
@@ -65,7 +65,7 @@ def run_task(verifier: Verifier, query: PreparedScan, task: Task, scan_of: Any) 
     """One task in this process: a Verification ("register") or (fitness, T_match_query) ("refine")."""
     match = scan_of(task[1])
     if task[0] == "register":
-        return verifier.register(query, match)
+        return verifier.register(query, match, task[2] if len(task) > 2 else None)
     if task[0] == "refine":
         return verifier.refine(query, match, task[2], coarse=bool(task[3]))
     raise ValueError(f"unknown registration task {task[0]!r}")
