@@ -29,6 +29,23 @@ def _one_torch_thread():
 
 
 @pytest.fixture
+def load_script():
+    """Import a repository script (benchmarks/ or scripts/, not a package) by its path relative to the repository."""
+    import importlib.util
+
+    repo = Path(__file__).resolve().parents[1]
+
+    def load(relpath: str):
+        path = repo / relpath
+        spec = importlib.util.spec_from_file_location(path.stem, path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    return load
+
+
+@pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)
 

@@ -2,23 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
 
-
-def _script():
-    spec = importlib.util.spec_from_file_location("cross_season_topk", REPO / "scripts" / "cross_season_topk.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_topk_truth_matches_a_loop(rng):
-    f = _script().topk_truth
+def test_topk_truth_matches_a_loop(rng, load_script):
+    f = load_script("scripts/cross_season_topk.py").topk_truth
     md, qd = rng.normal(size=(60, 8)), rng.normal(size=(25, 8))
     mxy, qxy = rng.uniform(0, 30, (60, 2)), rng.uniform(0, 30, (25, 2))
     mr, qr = rng.integers(0, 3, 60), rng.integers(0, 3, 25)

@@ -2,29 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
 
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("kiss_degeneracy", REPO / "benchmarks" / "kiss_degeneracy.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_mean_squared_distance_matches_a_kd_tree(rng):
+def test_mean_squared_distance_matches_a_kd_tree(rng, load_script):
     pytest.importorskip("numba")
     from scipy.spatial import cKDTree
 
     from orchnet.slam.grid_icp import MapGrid
 
-    bench = _bench()
+    bench = load_script("benchmarks/kiss_degeneracy.py")
     world = rng.uniform(-10, 10, (4000, 3))
     grid = MapGrid(world, 1.0)
     pts = rng.uniform(-11, 11, (500, 3))
