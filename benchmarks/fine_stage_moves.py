@@ -85,7 +85,7 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=1, help="re-register every Nth recorded pair (default 1: all)")
     args = ap.parse_args()
     if args.every < 1:
-        raise SystemExit("error: --every must be >= 1")
+        ap.error(f"--every {args.every}: expected a whole number >= 1")
     all_mv, all_fit, threshold = [], [], 0.8
     for d in args.datasets:
         pairs, v = record(d)
