@@ -337,6 +337,15 @@ def report(name: str, r: dict) -> None:
     )
 
 
+def speedup(before: dict, after: dict) -> str:
+    """'wall X -> Y ms/add = Rx faster (A -> B scans/s)' of two passes' results over the same adds."""
+    n, wb, wa = len(after["wall"]), before["wall"], after["wall"]
+    return (
+        f"wall {1e3 * wb.mean():.1f} -> {1e3 * wa.mean():.1f} ms/add = {wb.sum() / wa.sum():.2f}x faster "
+        f"({n / wb.sum():.1f} -> {n / wa.sum():.1f} scans/s)"
+    )
+
+
 def same_decisions(a: list, b: list) -> int:
     """How many add() calls differ in any candidate's match, fitness, pose bits or reason (0: identical)."""
     return sum(x != y for x, y in zip(a, b)) + abs(len(a) - len(b))
@@ -481,10 +490,8 @@ def main() -> None:
                 for dr, da in zip(r["decisions"], a["decisions"])
             )
             print(
-                f"  {skip} / {name} (out-of-reach candidates refused unregistered / all registered): wall "
-                f"{1e3 * a['wall'].mean():.1f} -> {1e3 * r['wall'].mean():.1f} ms/add = "
-                f"{a['wall'].sum() / r['wall'].sum():.2f}x faster ({n / a['wall'].sum():.1f} -> "
-                f"{n / r['wall'].sum():.1f} scans/s), {a['regs']} -> {r['regs']} candidates registered; same accepted "
+                f"  {skip} / {name} (out-of-reach candidates refused unregistered / all registered): "
+                f"{speedup(a, r)}, {a['regs']} -> {r['regs']} candidates registered; same accepted "
                 f"loops on {agree} of the {with_loops} frames with loops; every registered candidate identical on "
                 f"{n - differ} of {n} adds"
             )
@@ -500,10 +507,8 @@ def main() -> None:
             same = sum([kind(c) for c in x] == [kind(c) for c in y] for x, y in zip(r["decisions"], a["decisions"]))
             moved = sum(c != d for x, y in zip(r["decisions"], a["decisions"]) for c, d in zip(x, y))
             print(
-                f"  {skip} / {name} (off-pose candidates without their fine stage / every fine stage run): wall "
-                f"{1e3 * a['wall'].mean():.1f} -> {1e3 * r['wall'].mean():.1f} ms/add = "
-                f"{a['wall'].sum() / r['wall'].sum():.2f}x faster ({n / a['wall'].sum():.1f} -> "
-                f"{n / r['wall'].sum():.1f} scans/s); same accepted loops on {agree} of the {with_loops} frames with "
+                f"  {skip} / {name} (off-pose candidates without their fine stage / every fine stage run): "
+                f"{speedup(a, r)}; same accepted loops on {agree} of the {with_loops} frames with "
                 f"loops; every candidate's match and decision the same on {same} of {n} adds ({moved} candidates "
                 f"with another fitness or pose)"
             )

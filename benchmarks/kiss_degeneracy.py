@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -26,14 +25,6 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown CPU"
-    return next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.strip().startswith("Model name:")), "?")
 
 
 def mean_d2(grid, points: np.ndarray, pose: np.ndarray, max_distance: float) -> float:
@@ -124,6 +115,9 @@ def main() -> None:
 
     if 0.0 not in args.tau:
         args.tau = [0.0, *args.tau]
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from detector_speed import cpu_model  # the benchmarks' one lscpu reader
+
     print(f"kiss-icp degeneracy on {args.dataset}; {cpu_model()}")
     out = []
     runs = {}
