@@ -27,6 +27,9 @@ def test_settings_round_trip_and_validation():
         with pytest.raises(ConfigError, match=next(iter(bad))):
             AliasingSettings.from_dict(bad)
     assert AliasingSettings.from_dict({"support_fitness": None}).support_fitness is None
+    assert AliasingSettings().cumulative_margin is True
+    with pytest.raises(ConfigError, match="cumulative_margin"):
+        AliasingSettings.from_dict({"cumulative_margin": 1})
     assert AliasingSettings(support_fitness=0.7).to_dict()["support_fitness"] == 0.7
     with pytest.raises(ConfigError, match="unknown aliasing setting 'margn'"):
         AliasingSettings.from_dict({"margn": 0.1})
@@ -318,6 +321,63 @@ def test_odometry_of_a_confirmed_loop_overrules_a_lane_alias():
     late = _cand(20, 110, 0.9, t=np.linalg.inv(db[110]) @ _shift(x=1600.0))
     late_pose = _shift(x=1600.0 - 2.0)
     assert f.step(20, late_pose, [late], lambda _: alias, db.get) == [] and late.reason.startswith("lane_alias")
+
+
+def _narrow_run(leads, settings=None, shifts=None, poses=True):
+    """Queries 10, 11, ... each with one candidate at fitness 0.82 (its frame where the query is, or `shifts[i]`
+    metres across the lane) and a lane alternative at 0.82 - lead; returns (candidates, outputs, each candidate's
+    reason right after its own step)."""
+    from orchnet.loops.aliasing import Alternative
+
+    db, odo = _lane_world()
+    kw = {"sequence_length": 3, "sequence_gap": 1, "sequence_frames": 2, "late_confirmations": True}
+    f = _filter(odometry_tolerance_m=0.5, odometry_drift=0.0, margin=0.05, **{**kw, **(settings or {})})
+    cands, outs, why = [], [], []
+    for i, lead in enumerate(leads):
+        q = 10 + i
+        y = 0.0 if shifts is None else shifts[i]
+        t = np.linalg.inv(db[100 + i]) @ _shift(y=y) @ db[100 + i]  # the query y metres across, in frame 100 + i
+        c = _cand(q, 100 + i, 0.82, t=t)
+        alt = [Alternative(0.82 - lead, t @ _shift(y=SPACING), "lane+1")]
+        cands.append(c)
+        outs.append(f.step(q, odo[q] if poses else None, [c], lambda _, a=alt: a, db.get if poses else _no_pose))
+        why.append(c.reason)
+    return cands, outs, why
+
+
+def test_cumulative_lead_makes_narrow_leaders_that_agree_unique():
+    c, out, why = _narrow_run([0.02, 0.02, 0.02])
+    assert out[0] == [] and out[1] == [] and why[0].startswith("lane_alias") and why[1].startswith("lane_alias")
+    # the third narrow leader completes the sequence: 0.06 >= the margin 0.05; the earlier two are confirmed late
+    assert out[2] == [c[2], c[0], c[1]], c[2].reason
+    assert "cumulative lead 0.060 over 3 queries" in c[2].reason and "by cumulative lead" in c[2].reason
+    assert [x.confirmed_at for x in out[2]] == [None, 12, 12] and all(x.accepted for x in c)
+    assert c[0].reason.startswith("accepted: late, its cumulative lead")
+    # off: every one of them stays a lane alias
+    c, out, _ = _narrow_run([0.02, 0.02, 0.02], {"cumulative_margin": False})
+    assert out == [[], [], []] and all(x.reason.startswith("lane_alias") for x in c)
+    # the sequence test off (length 0 or 1): no cumulative lead either
+    c, out, _ = _narrow_run([0.02, 0.02, 0.02], {"sequence_length": 0})
+    assert out == [[], [], []]
+    # without poses the leaders agree by their matches (consecutive frames)
+    c, out, _ = _narrow_run([0.02, 0.02, 0.02], poses=False)
+    assert out[2] == [c[2], c[0], c[1]], c[2].reason
+
+
+def test_cumulative_lead_needs_the_sum_agreement_and_no_dissent():
+    # leads that add up to less than the margin: 0.03 < 0.05
+    c, out, _ = _narrow_run([0.01, 0.01, 0.01])
+    assert out == [[], [], []] and c[2].reason.startswith("lane_alias")
+    # a query where the alternative wins (negative lead) is no leader: one agreeing leader of the two needed
+    c, out, why = _narrow_run([0.02, -0.01, 0.04, 0.0])
+    assert out[2] == [] and why[2].startswith("lane_alias")
+    # a leader a lane over in the window disagrees: refused, even though two others agree
+    c, out, why = _narrow_run([0.02, 0.02, 0.02, 0.02], shifts=[0.0, SPACING, 0.0, 0.0])
+    assert out[2] == [] and out[3] == [], why
+    # a wide lead (>= margin) needs no help and counts only up to the margin for the others
+    c, out, why = _narrow_run([0.3, 0.001, 0.001])
+    assert out[0] == [] and why[0].startswith("sequence")  # unique, pending its sequence
+    assert out[2] == [c[2], c[0], c[1]] and "cumulative lead 0.052" in why[2], why
 
 
 def test_odometry_proposes_the_database_frame_it_predicts():

@@ -414,3 +414,13 @@ def test_detect_wheel_odometry_saves_a_map_scored_with_the_dataset_poses(tmp_pat
     positive = (np.linalg.norm(diff, axis=2) < m["r_th"]) & (across < q.meta["sim"]["row_spacing_m"] / 2)
     assert m["anchors"] == int(positive.any(axis=1).sum()) > 0
     assert m["true_positives"] == sum(bool(positive[lp["query"], lp["match"]]) for lp in summary["loops"])
+
+
+def test_detect_cumulative_flag_reaches_the_aliasing_settings(tmp_path, tiny_checkpoint, tiny_orchard):
+    """--no-cumulative / --cumulative set aliasing.cumulative_margin, which the JSON summary reports."""
+    for flag, want in (("--no-cumulative", False), ("--cumulative", True)):
+        out = tmp_path / f"{flag}.csv"
+        args = ["--checkpoint", tiny_checkpoint, "--dataset", tiny_orchard["summer"], "--out", out, "--verify"]
+        r = orchnet("detect", *args, "--max-frames", "30", "--json", "--no-progress", flag)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["aliasing"]["cumulative_margin"] is want

@@ -267,6 +267,12 @@ def register(app: typer.Typer) -> None:
         row_spacing: Optional[float] = typer.Option(
             None, "--row-spacing", help="Row spacing, metres (default: the dataset's meta.yaml, else 3.5)."
         ),
+        cumulative: Optional[bool] = typer.Option(
+            None,
+            "--cumulative/--no-cumulative",
+            help="With --verify: a candidate that leads its alternatives by less than --margin is still unique when "
+            "the previous queries' leaders agree with it and the leads add up to the margin (default on).",
+        ),
         workers: int = typer.Option(
             0,
             "--workers",
@@ -327,7 +333,12 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--odometry {odometry}: expected one of {', '.join(ODOMETRY_CHOICES)}")
         if pose_drift is not None and not (np.isfinite(pose_drift) and 0 <= pose_drift <= 1):
             raise ConfigError(f"--pose-drift {pose_drift}: expected a share of the path in [0, 1]")
-        alias_flags = {"margin": margin, "sequence_length": sequence_length, "row_spacing": row_spacing}
+        alias_flags = {
+            "margin": margin,
+            "sequence_length": sequence_length,
+            "row_spacing": row_spacing,
+            "cumulative_margin": cumulative,
+        }
         if pose_drift is not None:
             alias_flags["odometry_drift"] = float(pose_drift)
         alias_flags = {k: v for k, v in alias_flags.items() if v is not None}

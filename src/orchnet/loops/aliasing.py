@@ -23,6 +23,17 @@ a verified candidate is trusted only after three tests, in this order (each can 
    candidates of the top-k list that
    place the query somewhere else (more than half a row spacing away when the database frames
    have poses; more than `same_place_frames` frames apart in the database otherwise).
+   **Cumulative lead** (`cumulative_margin`): a candidate that leads every alternative, but by less
+   than `margin`, is still unique when the best candidates of `sequence_length` - 1 of the previous
+   `sequence_length` - 1 + `sequence_gap` queries led theirs too and agree with it (the same offset D,
+   below, within the odometry tolerance; without poses, matches within `sequence_frames` frames per
+   query), no other leader of those queries disagrees, and the leads add up to `margin`. Across
+   seasons every map lane fits a summer scan nearly as well (its trees stand where the true lane's
+   do) and with `map_lanes` lanes tried one of them comes within the margin of the truth, yet the
+   truth leads query after query: each query is a weak, independent look at the same question, and
+   the sum is the evidence (a sequential test in the spirit of Wald's). The loop is reported at the
+   query that completes it, its sequence's earlier queries with it (`confirmed_at`) when
+   `late_confirmations`; it needs no other sequence.
 2. **odometry consistency** (only when add() gets poses): every unique candidate implies an offset
    D = P_match @ T_match_query @ inv(P_query) between the map's frame and the query's odometry.
    Two loops agree when one's offset, applied to the other's query pose, lands within
@@ -165,6 +176,7 @@ class AliasingSettings:
     sequence_frames: int = 5
     late_confirmations: bool = True
     sequence_open: int = 10
+    cumulative_margin: bool = True
     odometry_overrule: bool = True
     odometry_proposals: int = 1
     sequence_proposals: bool = True
@@ -199,6 +211,7 @@ class AliasingSettings:
             "sequence_frames": (_whole(self.sequence_frames, 0), "a whole number of frames >= 0"),
             "late_confirmations": (isinstance(self.late_confirmations, bool), "true or false"),
             "sequence_open": (_whole(self.sequence_open, 0), "a whole number of queries >= 0 (0: off)"),
+            "cumulative_margin": (isinstance(self.cumulative_margin, bool), "true or false"),
             "odometry_overrule": (isinstance(self.odometry_overrule, bool), "true or false"),
             "odometry_proposals": (_whole(self.odometry_proposals, 0), "a whole number of frames >= 0 (0: off)"),
             "sequence_proposals": (isinstance(self.sequence_proposals, bool), "true or false"),
@@ -450,6 +463,18 @@ class _Evidence:
 
 
 @dataclass
+class _Leader:
+    """A query's best candidate that led every alternative (by `lead` in fitness; math.inf: none to lead)."""
+
+    query: int
+    match: int
+    offset: np.ndarray | None  # D = P_match T inv(P_query), None without poses
+    path: float
+    lead: float
+    candidate: LoopCandidate
+
+
+@dataclass
 class _Reference:
     """The latest accepted loop's map-to-odometry offset, where it still tells the lanes apart."""
 
@@ -489,6 +514,8 @@ class AliasingFilter:
             maxlen=max(settings.sequence_length - 1 + settings.sequence_gap, 1)
         )
         self._pool: deque[_Evidence] = deque()
+        # the leader (or None) of the same steps as _recent, oldest first (setting cumulative_margin)
+        self._leaders: deque[_Leader | None] = deque(maxlen=self._recent.maxlen)
         self._last_pose: np.ndarray | None = None
         self._path = 0.0
         self._open: tuple[int, int] | None = None  # (query, match) of the latest accepted loop
@@ -581,14 +608,16 @@ class AliasingFilter:
                 c.source = SEQUENCE_SOURCE
                 candidates.append(c)
         evidence: list[_Evidence] = []
+        leader: list[_Leader] = []
         out = self._decide(
-            query, query_pose, path, candidates, alternatives, match_pose, evidence, ref, max_translation
+            query, query_pose, path, candidates, alternatives, match_pose, evidence, ref, max_translation, leader
         )
         if out:
             self._remember(query, out)
             if evidence and evidence[0].offset is not None:
                 self._anchor = evidence[0]
         self._recent.append(evidence[0] if evidence else None)
+        self._leaders.append(leader[0] if leader else None)
         return out
 
     def _sequence_frame(self, query: int) -> int | None:
@@ -637,6 +666,7 @@ class AliasingFilter:
         evidence: list[_Evidence],
         ref: _Reference | None,
         max_translation: float,
+        leader: list[_Leader] | None = None,
     ) -> list[LoopCandidate]:
         s = self.settings
 
@@ -737,26 +767,38 @@ class AliasingFilter:
 
         best_alt = min(alts + others, key=lead, default=None)
         best.alternative_fitness = None if best_alt is None else float(best_alt.fitness)
-        if best_alt is not None and lead(best_alt) < s.margin:
-            code = "lane_alias" if best_alt.label.startswith("lane") else "ambiguous"
-            ref_fit = fit if best_alt.reference is None else best_alt.reference
-            best.accepted = False
-            best.reason = (
-                f"{code}: {best_alt.label} reaches fitness {best_alt.fitness:.3f} against {ref_fit:.3f} "
-                f"(margin {s.margin:g})"
-            )
-            return []
-        margin_note = "no alternative" if best_alt is None else f"margin {lead(best_alt):.3f}"
+        best_lead = math.inf if best_alt is None else lead(best_alt)
+        p_m = match_pose(best.match)
+        offset = None
+        if _finite_pose(query_pose) and _finite_pose(p_m) and best.relative_pose is not None:
+            offset = p_m @ best.relative_pose @ np.linalg.inv(query_pose)
+        if best_lead > 0 and leader is not None:
+            leader.append(_Leader(query, best.match, offset, path, best_lead, best))
+        cumulative: list[_Leader] | None = None
+        if best_alt is not None and best_lead < s.margin:
+            cumulative = self._cumulative(query, best.match, offset, path, best_lead, query_pose)
+            if cumulative is None:
+                code = "lane_alias" if best_alt.label.startswith("lane") else "ambiguous"
+                ref_fit = fit if best_alt.reference is None else best_alt.reference
+                best.accepted = False
+                best.reason = (
+                    f"{code}: {best_alt.label} reaches fitness {best_alt.fitness:.3f} against {ref_fit:.3f} "
+                    f"(margin {s.margin:g})"
+                )
+                return []
+        margin_note = "no alternative" if best_alt is None else f"margin {best_lead:.3f}"
+        if cumulative is not None:
+            total = best_lead + sum(min(e.lead, s.margin) for e in cumulative)
+            margin_note += f", cumulative lead {total:.3f} over {len(cumulative) + 1} queries"
         if overrule:
             margin_note += f", lane shifts and {overruled} other candidates overruled by the odometry"
         elif in_lane:
             margin_note += ", proposed by the open sequence and registered in its lane (no lane shifts)"
         # 2. odometry consistency
         ev = _Evidence(query=query, match=best.match, offset=None, path=path, candidate=best)
-        p_m = match_pose(best.match)
         odo_note = ""
-        if s.odometry and _finite_pose(query_pose) and _finite_pose(p_m) and best.relative_pose is not None:
-            ev.offset = p_m @ best.relative_pose @ np.linalg.inv(query_pose)
+        if s.odometry and offset is not None:
+            ev.offset = offset
             agree, disagree = self._vote(ev, query_pose)
             self._pool.append(ev)
             if agrees[id(best)]:
@@ -774,7 +816,12 @@ class AliasingFilter:
         # 3. sequential consistency (a loop the confirmed loop's odometry supports needs none)
         seq_note = ""
         late: list[LoopCandidate] = []
-        if s.sequence_length > 1 and not agrees[id(best)]:
+        if cumulative is not None:
+            # the cumulative lead is a sequence of its own: its earlier queries' loops are confirmed with it
+            seq_note = f", sequence {len(cumulative) + 1}/{s.sequence_length} by cumulative lead"
+            if s.late_confirmations:
+                late = self._confirm_leaders(query, cumulative)
+        elif s.sequence_length > 1 and not agrees[id(best)]:
             need = s.sequence_length - 1
             if cont[id(best)]:
                 seq_note = f", continues the sequence accepted at query {self._open[0]}"
@@ -886,6 +933,46 @@ class AliasingFilter:
             return None
         here = np.linalg.solve(np.asarray(p_m, dtype=np.float64), np.asarray(query_pose, dtype=np.float64))
         return here[:3, 3].copy(), float(tol + margin)
+
+    def _agree(self, a: _Leader, match: int, offset: np.ndarray | None, path: float, query: int, pose) -> bool:
+        """Whether leader `a` puts the query where (offset, match) does: the vote's test with poses, else
+        the sequence test's match frames."""
+        s = self.settings
+        if a.offset is not None and offset is not None and _finite_pose(pose):
+            tol = s.odometry_tolerance_m + s.odometry_drift * abs(path - a.path)
+            return float(np.linalg.norm((a.offset @ pose)[:3, 3] - (offset @ pose)[:3, 3])) <= tol
+        if (a.offset is None) != (offset is None):
+            return False
+        return abs(a.match - match) <= s.sequence_frames * abs(query - a.query)
+
+    def _cumulative(
+        self, query: int, match: int, offset: np.ndarray | None, path: float, lead: float, pose: np.ndarray | None
+    ) -> list[_Leader] | None:
+        """The earlier leaders that make a narrow lead (0 < lead < margin) unique (setting cumulative_margin):
+        sequence_length - 1 of the recent steps' leaders agree with it, none of them disagrees, and the leads
+        (each counted up to the margin) add up to the margin; else None."""
+        s = self.settings
+        if not s.cumulative_margin or s.sequence_length <= 1 or not lead > 0:
+            return None
+        recent = [a for a in self._leaders if a is not None]
+        agreeing = [a for a in recent if self._agree(a, match, offset, path, query, pose)]
+        if len(agreeing) < len(recent) or len(agreeing) < s.sequence_length - 1:
+            return None
+        if lead + sum(min(a.lead, s.margin) for a in agreeing) < s.margin:
+            return None
+        return agreeing
+
+    def _confirm_leaders(self, query: int, leaders: list[_Leader]) -> list[LoopCandidate]:
+        """The refused or pending loops of the earlier leaders a cumulative lead confirmed, now accepted."""
+        out = []
+        for a in leaders:
+            c = a.candidate
+            if c.accepted or not (c.reason or "").startswith(("lane_alias", "ambiguous", "sequence")):
+                continue
+            c.accepted, c.confirmed_at = True, query
+            c.reason = f"accepted: late, its cumulative lead was completed at query {query}"
+            out.append(c)
+        return out
 
     def _confirm_late(self, query: int, match: int) -> list[LoopCandidate]:
         """The pending loops of the earlier queries of the sequence `query` confirmed, now accepted (oldest first)."""
