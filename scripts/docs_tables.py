@@ -604,6 +604,7 @@ def main() -> None:
     ap.add_argument("--localize", type=Path, help="folder of `orchnet localize --json` outputs: docs/localize.md block")
     ap.add_argument("--crop", type=Path, help="a scripts/crop_ablation.py --out folder: docs/training.md crop block")
     ap.add_argument("--detect", type=Path, nargs="+", help="`orchnet detect --json` outputs: docs/loops.md block")
+    ap.add_argument("--detect-block", default="detect-v3", help="docs/loops.md block that --detect rewrites")
     ap.add_argument("--peer", type=Path, nargs="+", help="peer_kiss_slam.py --json outputs: the README's peer-slam")
     args = ap.parse_args()
     stale = []
@@ -611,7 +612,7 @@ def main() -> None:
         rewrite_block("README.md", "peer-slam", peer_block(args.peer))
         return
     if args.detect:
-        rewrite_block("docs/loops.md", "detect-v3", detect_block(args.detect))
+        rewrite_block("docs/loops.md", args.detect_block, detect_block(args.detect))
         return
     if args.crop:
         rewrite_block("docs/training.md", "crop-ablation", crop_block(args.crop))

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from orchnet.errors import DataError
+from test_hostile import interruptible
 
 ORCHNET = str(Path(sys.executable).with_name("orchnet"))
 
@@ -101,6 +102,7 @@ def test_demo_interrupted_during_training_stops_the_side_process(tmp_path, sig, 
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=interruptible,
     )
     t0 = time.monotonic()
     kids: set[int] = set()

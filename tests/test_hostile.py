@@ -33,8 +33,21 @@ def orchnet(*args: str, cwd: Path | None = None, umask: int | None = None, timeo
     )
 
 
+def interruptible() -> None:
+    """preexec_fn of a child the test interrupts: SIGINT at its default, so the child's Python raises
+    KeyboardInterrupt on it even when the suite runs as a background job (whose children start with SIGINT
+    ignored, and a Python started so keeps ignoring it)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([ORCHNET, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [ORCHNET, *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=interruptible,
+    )
 
 
 def wait_for(predicate, proc: subprocess.Popen, timeout: float = 300.0) -> None:
