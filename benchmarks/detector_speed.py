@@ -351,6 +351,15 @@ def same_decisions(a: list, b: list) -> int:
     return sum(x != y for x, y in zip(a, b)) + abs(len(a) - len(b))
 
 
+def variant_pairs(res: dict, names, suffix: str):
+    """(pass, variant, its results, the variant's) for each variant pass in `names` that ran beside the pass it
+    varies (the variant's name without `suffix`)."""
+    for name in names:
+        skip = name.replace(suffix, "")
+        if name in res and skip in res:
+            yield skip, name, res[skip], res[name]
+
+
 def compare_loops(a: list, b: list) -> tuple[int, int, float]:
     """(frames whose accepted matches agree, frames with loops in either, max |fitness difference| over agreeing)."""
     agree = with_loops = 0
@@ -479,39 +488,32 @@ def main() -> None:
                 f"  {name} / current: every candidate's match and decision (reason) the same on {same} of "
                 f"{len(a)} adds; largest fitness difference {max(fit, default=0.0):.2e}"
             )
-    for name in REGISTER_ALL:
-        skip = name.replace("/register-all", "")
-        if name in res and skip in res:
-            r, a = res[skip], res[name]
-            n = len(r["wall"])
-            agree, with_loops, worst = compare_loops(r["loops"], a["loops"])
-            differ = sum(
-                any(x != y for x, y in zip(dr, da) if x[1] is not None)
-                for dr, da in zip(r["decisions"], a["decisions"])
-            )
-            print(
-                f"  {skip} / {name} (out-of-reach candidates refused unregistered / all registered): "
-                f"{speedup(a, r)}, {a['regs']} -> {r['regs']} candidates registered; same accepted "
-                f"loops on {agree} of the {with_loops} frames with loops; every registered candidate identical on "
-                f"{n - differ} of {n} adds"
-            )
-    for name in FINE_ALL:
-        skip = name.replace("/fine-all", "")
-        if name in res and skip in res:
-            r, a = res[skip], res[name]
-            n = len(r["wall"])
-            agree, with_loops, worst = compare_loops(r["loops"], a["loops"])
-            # a decision: the candidate's match and the kind of its reason (the text before ':'; the figures in it
-            # are the coarse stage's where the fine one was skipped)
-            kind = lambda c: (c[0], None if c[3] is None else c[3].split(":")[0])  # noqa: E731
-            same = sum([kind(c) for c in x] == [kind(c) for c in y] for x, y in zip(r["decisions"], a["decisions"]))
-            moved = sum(c != d for x, y in zip(r["decisions"], a["decisions"]) for c, d in zip(x, y))
-            print(
-                f"  {skip} / {name} (off-pose candidates without their fine stage / every fine stage run): "
-                f"{speedup(a, r)}; same accepted loops on {agree} of the {with_loops} frames with "
-                f"loops; every candidate's match and decision the same on {same} of {n} adds ({moved} candidates "
-                f"with another fitness or pose)"
-            )
+    for skip, name, r, a in variant_pairs(res, REGISTER_ALL, "/register-all"):
+        n = len(r["wall"])
+        agree, with_loops, worst = compare_loops(r["loops"], a["loops"])
+        differ = sum(
+            any(x != y for x, y in zip(dr, da) if x[1] is not None) for dr, da in zip(r["decisions"], a["decisions"])
+        )
+        print(
+            f"  {skip} / {name} (out-of-reach candidates refused unregistered / all registered): "
+            f"{speedup(a, r)}, {a['regs']} -> {r['regs']} candidates registered; same accepted "
+            f"loops on {agree} of the {with_loops} frames with loops; every registered candidate identical on "
+            f"{n - differ} of {n} adds"
+        )
+    for skip, name, r, a in variant_pairs(res, FINE_ALL, "/fine-all"):
+        n = len(r["wall"])
+        agree, with_loops, worst = compare_loops(r["loops"], a["loops"])
+        # a decision: the candidate's match and the kind of its reason (the text before ':'; the figures in it
+        # are the coarse stage's where the fine one was skipped)
+        kind = lambda c: (c[0], None if c[3] is None else c[3].split(":")[0])  # noqa: E731
+        same = sum([kind(c) for c in x] == [kind(c) for c in y] for x, y in zip(r["decisions"], a["decisions"]))
+        moved = sum(c != d for x, y in zip(r["decisions"], a["decisions"]) for c, d in zip(x, y))
+        print(
+            f"  {skip} / {name} (off-pose candidates without their fine stage / every fine stage run): "
+            f"{speedup(a, r)}; same accepted loops on {agree} of the {with_loops} frames with "
+            f"loops; every candidate's match and decision the same on {same} of {n} adds ({moved} candidates "
+            f"with another fitness or pose)"
+        )
     load = os.getloadavg()
     print(f"load average now {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     if tmp is not None:

@@ -460,18 +460,8 @@ class _Evidence:
     offset: np.ndarray | None  # D = P_match T inv(P_query), None without poses
     path: float  # odometry path length at the query (metres), nan without poses
     candidate: LoopCandidate | None = None  # the query's best candidate (a pending one may be confirmed late)
-
-
-@dataclass
-class _Leader:
-    """A query's best candidate that led every alternative (by `lead` in fitness; math.inf: none to lead)."""
-
-    query: int
-    match: int
-    offset: np.ndarray | None  # D = P_match T inv(P_query), None without poses
-    path: float
-    lead: float
-    candidate: LoopCandidate
+    #: by how much it led every alternative in fitness (math.inf: none to lead; setting cumulative_margin)
+    lead: float = math.inf
 
 
 @dataclass
@@ -515,7 +505,7 @@ class AliasingFilter:
         )
         self._pool: deque[_Evidence] = deque()
         # the leader (or None) of the same steps as _recent, oldest first (setting cumulative_margin)
-        self._leaders: deque[_Leader | None] = deque(maxlen=self._recent.maxlen)
+        self._leaders: deque[_Evidence | None] = deque(maxlen=self._recent.maxlen)
         self._last_pose: np.ndarray | None = None
         self._path = 0.0
         self._open: tuple[int, int] | None = None  # (query, match) of the latest accepted loop
@@ -608,7 +598,7 @@ class AliasingFilter:
                 c.source = SEQUENCE_SOURCE
                 candidates.append(c)
         evidence: list[_Evidence] = []
-        leader: list[_Leader] = []
+        leader: list[_Evidence] = []
         out = self._decide(
             query, query_pose, path, candidates, alternatives, match_pose, evidence, ref, max_translation, leader
         )
@@ -666,7 +656,7 @@ class AliasingFilter:
         evidence: list[_Evidence],
         ref: _Reference | None,
         max_translation: float,
-        leader: list[_Leader] | None = None,
+        leader: list[_Evidence] | None = None,
     ) -> list[LoopCandidate]:
         s = self.settings
 
@@ -773,8 +763,8 @@ class AliasingFilter:
         if _finite_pose(query_pose) and _finite_pose(p_m) and best.relative_pose is not None:
             offset = p_m @ best.relative_pose @ np.linalg.inv(query_pose)
         if best_lead > 0 and leader is not None:
-            leader.append(_Leader(query, best.match, offset, path, best_lead, best))
-        cumulative: list[_Leader] | None = None
+            leader.append(_Evidence(query, best.match, offset, path, candidate=best, lead=best_lead))
+        cumulative: list[_Evidence] | None = None
         if best_alt is not None and best_lead < s.margin:
             cumulative = self._cumulative(query, best.match, offset, path, best_lead, query_pose)
             if cumulative is None:
@@ -934,7 +924,9 @@ class AliasingFilter:
         here = np.linalg.solve(np.asarray(p_m, dtype=np.float64), np.asarray(query_pose, dtype=np.float64))
         return here[:3, 3].copy(), float(tol + margin)
 
-    def _agree(self, a: _Leader, match: int, offset: np.ndarray | None, path: float, query: int, pose) -> bool:
+    def _agree(
+        self, a: _Evidence, match: int, offset: np.ndarray | None, path: float, query: int, pose: np.ndarray | None
+    ) -> bool:
         """Whether leader `a` puts the query where (offset, match) does: the vote's test with poses, else
         the sequence test's match frames."""
         s = self.settings
@@ -947,7 +939,7 @@ class AliasingFilter:
 
     def _cumulative(
         self, query: int, match: int, offset: np.ndarray | None, path: float, lead: float, pose: np.ndarray | None
-    ) -> list[_Leader] | None:
+    ) -> list[_Evidence] | None:
         """The earlier leaders that make a narrow lead (0 < lead < margin) unique (setting cumulative_margin):
         sequence_length - 1 of the recent steps' leaders agree with it, none of them disagrees, and the leads
         (each counted up to the margin) add up to the margin; else None."""
@@ -962,12 +954,12 @@ class AliasingFilter:
             return None
         return agreeing
 
-    def _confirm_leaders(self, query: int, leaders: list[_Leader]) -> list[LoopCandidate]:
+    def _confirm_leaders(self, query: int, leaders: list[_Evidence]) -> list[LoopCandidate]:
         """The refused or pending loops of the earlier leaders a cumulative lead confirmed, now accepted."""
         out = []
         for a in leaders:
             c = a.candidate
-            if c.accepted or not (c.reason or "").startswith(("lane_alias", "ambiguous", "sequence")):
+            if c is None or c.accepted or not (c.reason or "").startswith(("lane_alias", "ambiguous", "sequence")):
                 continue
             c.accepted, c.confirmed_at = True, query
             c.reason = f"accepted: late, its cumulative lead was completed at query {query}"
